@@ -11,6 +11,8 @@ from __future__ import annotations
 import dataclasses
 import math
 
+from jaxcal.augment import AugmentConfig
+
 # The paper's synthesis ranges (DESIGN.md), in the normalized convention of the output image.
 PAPER_RANGES = (("f", (0.6, 1.8)), ("cx", (0.45, 0.55)), ("cy", (0.45, 0.55)), ("lam", (-1.0, 0.0)))
 KITTI_HW = (375, 1242)
@@ -54,6 +56,9 @@ class TrainConfig:
     checkpoint_every_steps: int = 500
     keep_checkpoints: int = 3
     loader_workers: int = 0
+    # Photometric domain randomization after the synthesis, training images only (jaxcal.augment;
+    # the paper had none: its sources were real photographs already).
+    augment: AugmentConfig = AugmentConfig.none()
 
     @property
     def sources_per_step(self) -> int:
@@ -112,6 +117,8 @@ def config_from_dict(values: dict) -> TrainConfig:
             values[name] = tuple(int(v) for v in values[name])
     if "source_options" in values:
         values["source_options"] = tuple((str(k), v) for k, v in values["source_options"])
+    if isinstance(values.get("augment"), dict):
+        values["augment"] = AugmentConfig.from_dict(values["augment"])
     if "ranges" in values:
         values["ranges"] = tuple(
             (str(n), (float(lo), float(hi))) for n, (lo, hi) in values["ranges"]
@@ -153,6 +160,9 @@ PRESETS = {
         val_images=200,
         val_every_steps=500,
         checkpoint_every_steps=250,
+        # The renderer's images are clean; real dash-cams add colour casts, noise, blur,
+        # vignetting and JPEG (docs/augment.md: the defaults and why).
+        augment=AugmentConfig(),
     ),
     # End to end in well under two minutes: a tiny network on tiny images.
     "smoke": TrainConfig(

@@ -67,6 +67,7 @@ from flax import nnx
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxcal import checkpoints
+from jaxcal.augment import AugmentConfig
 from jaxcal.configs import PRESETS, TrainConfig, config_from_dict
 from jaxcal.data import loader
 
@@ -199,9 +200,12 @@ def l1_losses(predictions: dict, labels: dict, config: TrainConfig) -> dict:
 
 def train_step(state: TrainState, batch: dict, *, graphdef, tx, config: TrainConfig):
     """One optimization step -> ``(new state, metrics {"loss", "l1_cx", ...} scalars)``."""
-    images, labels = synthesize_batch(
-        jax.random.fold_in(state.key, state.step), batch, config, variants=config.variants
-    )
+    step_key = jax.random.fold_in(state.key, state.step)
+    images, labels = synthesize_batch(step_key, batch, config, variants=config.variants)
+    if config.augment.enabled:
+        from jaxcal.augment import augment
+
+        images = augment(jax.random.fold_in(step_key, 1), images, config=config.augment)
 
     def loss_fn(params):
         model = nnx.merge(graphdef, params, state.model["batch_stats"])
@@ -652,9 +656,13 @@ def _check_sources(config: TrainConfig, source, mesh: Mesh) -> None:
     )  # fmt: skip
 
 
-def _train_record(run: _Run, step: int, pending: list, images: int, seconds: float, lr) -> dict:
-    """The mean of the steps' metrics since the last log line, as one JSON-able record."""
+def _train_record(run: _Run, step: int, pending: list, images: int, window_start: float, lr):
+    """The mean of the steps' metrics since the last log line, as one JSON-able record.
+
+    The clock stops after the fetch: steps are dispatched asynchronously, so before it the
+    window would hold only their dispatch time."""
     fetched = jax.device_get(pending)
+    seconds = time.perf_counter() - window_start
     averaged = {name: float(np.mean([m[name] for m in fetched])) for name in fetched[0]}
     return {
         "kind": "train",
@@ -763,9 +771,8 @@ def _loop(run: _Run, graphdef, state: TrainState, val_source, show_progress, unt
             pending.append(metrics)
             window_images += config.batch_size
             if step % config.log_every_steps == 0 or step == stop_step:
-                seconds = time.perf_counter() - window_start
                 record = _train_record(
-                    run, step, pending, window_images, seconds, schedule(step - 1)
+                    run, step, pending, window_images, window_start, schedule(step - 1)
                 )
                 run.log.write(record)
                 bar.update(
@@ -785,6 +792,8 @@ def _loop(run: _Run, graphdef, state: TrainState, val_source, show_progress, unt
             if run.checkpoint_due(step):
                 run.save(state, step)
                 saved_step = step
+            if not pending:  # validation and saving are not training time
+                window_start = time.perf_counter()
     if saved_step != step:
         run.save(state, step)
     signum = stop.requested()
@@ -838,6 +847,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--log-every", type=int, dest="log_every_steps")
     parser.add_argument("--workers", type=int, dest="loader_workers")
     parser.add_argument(
+        "--augment",
+        choices=("none", "default"),
+        dest="augment_mode",
+        help="photometric domain randomization of training images (default: the preset's)",
+    )
+    parser.add_argument(
         "--distributed",
         action="store_true",
         help="multi-host: jax.distributed.initialize() (cluster auto-detection, or the three "
@@ -861,6 +876,10 @@ def resolve_config(args: argparse.Namespace, workdir: pathlib.Path) -> TrainConf
     for name in ("image_hw", "source_hw", "stage_sizes"):
         if name in overrides:
             overrides[name] = tuple(overrides[name])
+    if args.augment_mode is not None:
+        overrides["augment"] = (
+            AugmentConfig() if args.augment_mode == "default" else (AugmentConfig.none())
+        )
     config_path = workdir / "config.json"
     if args.resume and config_path.exists():
         base = config_from_dict(json.loads(config_path.read_text())["config"])

@@ -15,7 +15,8 @@ import numpy as np
 import pytest
 
 from jaxcal import checkpoints, train
-from jaxcal.configs import TrainConfig
+from jaxcal.augment import AugmentConfig
+from jaxcal.configs import TrainConfig, config_from_dict
 
 # A tiny network (ResNet-34's layout at width 4, one block per stage) on 32x96 inputs: the
 # training machinery compiles in seconds.
@@ -32,6 +33,7 @@ CONFIG = TrainConfig(
     val_images=6,
     log_every_steps=1,
     checkpoint_every_steps=100,
+    augment=AugmentConfig(),  # resume must reproduce the random augmentation too
 )
 
 
@@ -111,6 +113,31 @@ def test_resume_refuses_a_different_run(tmp_path):
         _run(tmp_path / "run", config=dataclasses.replace(CONFIG, width=8), resume=True)
     with pytest.raises(checkpoints.CheckpointError, match="no finished checkpoint"):
         _run(tmp_path / "empty", resume=True)
+
+
+def test_config_round_trips_through_json_with_its_augmentation():
+    config = dataclasses.replace(CONFIG, augment=AugmentConfig(p_jpeg=0.25, blur_sigma=(0.1, 0.5)))
+    restored = config_from_dict(json.loads(json.dumps(config.to_json_dict())))
+    assert restored == config and hash(restored) == hash(config)
+    assert config_from_dict({"preset": "old"}).augment == AugmentConfig.none()
+
+
+def test_augmentation_is_applied_in_the_train_step():
+    # The same step (same sources, same cameras) with and without augmentation.
+    mesh = train.make_mesh()
+    source = TextureSource(2)
+    batch = train.global_batch(
+        {"image": np.stack([source[i]["image"] for i in range(2)]), "K": np.stack([source.K] * 2)},
+        mesh,
+    )
+    losses = []
+    for augment in (AugmentConfig.none(), AugmentConfig()):
+        config = dataclasses.replace(CONFIG, augment=augment)
+        graphdef, _, state = train.create_train_state(config, key=jax.random.key(0), total_steps=4)
+        step = train.jit_train_step(graphdef, config, 4, mesh)
+        _, metrics = step(jax.device_put(state, train.replicated(mesh)), batch)
+        losses.append(float(metrics["loss"]))
+    assert np.all(np.isfinite(losses)) and losses[0] != losses[1]
 
 
 def test_a_fixed_batch_is_overfit():
