@@ -76,8 +76,11 @@ class SceneConfig:
     block_m: tuple[float, float] = (65.0, 150.0)
     outer_block_m: tuple[float, float] = (60.0, 90.0)
     urban: tuple[float, float] = (0.0, 1.0)
+    # Capacities of the padded arrays (one compiled renderer for every seed). Over train seeds
+    # 1000-1999 the largest scene needs 6713 boxes and 3186 ellipsoids (seed 1436; p99 6056 and
+    # 2862); culling keeps the cost of the padding small.
     max_boxes: int = 8192
-    max_ellipsoids: int = 3072
+    max_ellipsoids: int = 4096
     max_streets: int = 12
     skyline_bins: int = 1024
 
