@@ -316,28 +316,6 @@ def write_opencv_yaml(path, camera: Camera, hw: tuple[int, int], *, grid: int = 
     return max_error_px
 
 
-def read_opencv_yaml(path) -> tuple[np.ndarray, np.ndarray, tuple[int, int]]:
-    """``(K (3, 3), dist (n,), hw)`` from an OpenCV calibration YAML; ``ValueError`` naming the
-    file and the missing key."""
-    import cv2
-
-    storage = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    if not storage.isOpened():
-        raise ValueError(f"{path}: cannot open as OpenCV FileStorage")
-    try:
-        values = {}
-        for key in ("camera_matrix", "distortion_coefficients", "image_width", "image_height"):
-            node = storage.getNode(key)
-            if node.empty():
-                raise ValueError(f"{path}: missing key {key!r}")
-            values[key] = node.mat() if key.endswith(("matrix", "coefficients")) else node.real()
-    finally:
-        storage.release()
-    K = np.asarray(values["camera_matrix"], np.float64).reshape(3, 3)
-    dist = np.asarray(values["distortion_coefficients"], np.float64).ravel()
-    return K, dist, (int(values["image_height"]), int(values["image_width"]))
-
-
 # The ORB extractor and viewer settings of ORB-SLAM's monocular KITTI examples: without them the
 # file does not run.
 _ORB_SETTINGS = """

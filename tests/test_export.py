@@ -10,6 +10,7 @@ import pytest
 
 from jaxcal import export
 from jaxcal.camera import Camera
+from jaxcal.data.folder import read_opencv_matrices
 
 HW = (375, 1242)
 CAMERA = Camera(0.58, 0.49, 0.46, -0.39)
@@ -130,7 +131,7 @@ def test_opencv_yaml_reads_back_with_filestorage(tmp_path):
     np.testing.assert_allclose(K, np.asarray(CAMERA.K(HW)), rtol=1e-6)
     assert dist.shape == (5,) and dist[2] == dist[3] == 0.0
     _assert_polynomial_within_reported_error(K, dist, max_error)
-    K_read, dist_read, hw = export.read_opencv_yaml(path)
+    K_read, dist_read, hw = read_opencv_matrices(path)
     assert hw == HW
     np.testing.assert_array_equal(K_read, K)
     np.testing.assert_array_equal(dist_read, dist)
@@ -139,8 +140,8 @@ def test_opencv_yaml_reads_back_with_filestorage(tmp_path):
 def test_read_opencv_yaml_names_a_missing_key(tmp_path):
     path = tmp_path / "partial.yaml"
     path.write_text("%YAML:1.0\n---\nimage_width: 10\nimage_height: 10\n")
-    with pytest.raises(ValueError, match="partial.yaml: missing key 'camera_matrix'"):
-        export.read_opencv_yaml(path)
+    with pytest.raises(ValueError, match="partial.yaml: key 'camera_matrix': missing"):
+        read_opencv_matrices(path)
 
 
 @pytest.mark.parametrize("version", [2, 3])

@@ -87,12 +87,13 @@ class Calibration:
 # ---- OpenCV YAML ----------------------------------------------------------------------------
 
 
-def read_opencv_yaml(path: Path, image_hw: Callable[[], tuple[int, int]]) -> Calibration:
-    """An OpenCV FileStorage calibration (``camera_matrix``, ``distortion_coefficients``, ...).
-
-    ``image_hw()`` gives the image size to fit the division model over when the file has none."""
+def read_opencv_matrices(path) -> tuple[np.ndarray, np.ndarray, tuple[int, int] | None]:
+    """``(K (3, 3), dist (n,), hw or None)`` from an OpenCV FileStorage calibration
+    (``camera_matrix``, ``distortion_coefficients``, optional ``image_width``/``image_height``);
+    a ``ValueError`` ``"FILE[:LINE]: key 'KEY': PROBLEM"`` for anything unreadable."""
     import cv2
 
+    path = Path(path)
     text = path.read_text(errors="replace")
     try:
         storage = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
@@ -129,6 +130,14 @@ def read_opencv_yaml(path: Path, image_hw: Callable[[], tuple[int, int]]) -> Cal
     K = K.astype(np.float64)
     if not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
         raise key_error(path, text, "camera_matrix", "focal lengths must be positive and finite")
+    return K, dist, hw
+
+
+def read_opencv_yaml(path: Path, image_hw: Callable[[], tuple[int, int]]) -> Calibration:
+    """An OpenCV calibration (:func:`read_opencv_matrices`) as the division model.
+
+    ``image_hw()`` gives the image size to fit the division model over when the file has none."""
+    K, dist, hw = read_opencv_matrices(path)
     if not np.any(dist):
         return Calibration(K, hw, None, 0.0)
     fit_hw = hw or image_hw()
