@@ -33,7 +33,7 @@ class TrainConfig:
     stage_sizes: tuple[int, ...] = (3, 4, 6, 3)  # ResNet-34; fewer blocks only for fast tests
     head_features: int | None = None  # channels of the heads' 3x3 convs (None: the layer3 width)
     compute_dtype: str = "float32"  # float32 | bfloat16 (parameters stay float32)
-    init: str | None = None  # torchvision:PATH (.pth or .safetensors) for the backbone
+    init: str | None = None  # torchvision:PATH (the backbone) | jaxcal:PATH (the network)
     image_hw: tuple[int, int] = (320, 960)  # network input
     source_hw: tuple[int, int] = KITTI_HW  # calibrated source images fed to the synthesis
     ranges: tuple = PAPER_RANGES

@@ -30,7 +30,9 @@ the global batch.
 **Checkpoints** (:mod:`jaxcal.checkpoints`): model, optimizer, loader state, step, RNG key and
 config every ``checkpoint_every_steps``, at the end, and on SIGINT/SIGTERM (the signal finishes
 the current step, saves, and exits with 128 + the signal number). ``--resume`` continues
-exactly: the same parameters as a run that never stopped.
+exactly: the same parameters as a run that never stopped. ``--init jaxcal:RUN`` instead starts a
+new run (its own schedule and optimizer state) from another run's network, to train on once a
+schedule has ended; ``--init torchvision:PATH`` loads ImageNet weights into the backbone.
 
 **What a user sees**: a progress bar (step, images/s, loss, ETA); ``config.json``,
 ``metrics.jsonl`` (one JSON object per log line, ``"kind": "train" | "val"``) and, at the end,
@@ -125,15 +127,36 @@ def make_optimizer(config: TrainConfig, total_steps: int) -> optax.GradientTrans
     return optax.adam(learning_rate_schedule(config, total_steps))
 
 
+# What must agree for a jaxcal checkpoint's weights to initialize a run.
+ARCHITECTURE_KEYS = ("model", "width", "stage_sizes", "head_features", "ranges")
+
+
 def _load_init_weights(config: TrainConfig, graphdef, model_state: dict) -> dict:
-    """``model_state`` with the backbone replaced by ``config.init``'s torchvision weights."""
+    """``model_state`` replaced by ``config.init``'s weights: ``torchvision:PATH`` (the
+    backbone) or ``jaxcal:PATH`` (the whole network: a workdir, checkpoint or exported file)."""
     from jaxcal import torch_convert
 
     kind, _, path = config.init.partition(":")
+    if kind == "jaxcal" and path:
+        return _jaxcal_init_weights(config, path)
     if kind != "torchvision" or not path:
-        raise ValueError(f"--init must be torchvision:PATH, got {config.init!r}")
+        raise ValueError(f"--init must be torchvision:PATH or jaxcal:PATH, got {config.init!r}")
     model = checkpoints.merge_model(graphdef, model_state, train=True)
     torch_convert.load_torchvision_backbone(model.backbone, path)
+    return checkpoints.split_model(model)[1]
+
+
+def _jaxcal_init_weights(config: TrainConfig, path: str) -> dict:
+    """Parameters and BatchNorm statistics of a jaxcal model with the same architecture (to go
+    on training it with a new schedule, data or resolution)."""
+    model, stored = checkpoints.load_model_for_inference(path)
+    ours = config.to_json_dict()
+    different = [k for k in ARCHITECTURE_KEYS if json.dumps(stored.get(k)) != json.dumps(ours[k])]
+    if different:
+        raise ValueError(
+            f"--init jaxcal:{path}: its network differs in {different} "
+            f"({', '.join(f'{k}={stored.get(k)!r}' for k in different)})"
+        )
     return checkpoints.split_model(model)[1]
 
 
@@ -823,7 +846,11 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--model", choices=("deepsup", "multitask"))
     parser.add_argument("--workdir", help="default: runs/PRESET-MODEL")
     parser.add_argument("--resume", action="store_true", help="continue from the latest checkpoint")
-    parser.add_argument("--init", help="torchvision:PATH (.pth or .safetensors ResNet-34)")
+    parser.add_argument(
+        "--init",
+        help="torchvision:PATH (a .pth or .safetensors ResNet-34: the backbone) | jaxcal:PATH "
+        "(a workdir, checkpoint or exported model of the same network: all of it)",
+    )
     parser.add_argument("--steps", type=int, dest="max_steps", help="stop after this many steps")
     parser.add_argument("--epochs", type=float)
     parser.add_argument("--batch-size", type=int)

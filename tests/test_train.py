@@ -140,6 +140,21 @@ def test_augmentation_is_applied_in_the_train_step():
     assert np.all(np.isfinite(losses)) and losses[0] != losses[1]
 
 
+def test_jaxcal_init_starts_from_the_trained_network(tmp_path):
+    _run(tmp_path / "first", until_step=2)
+    config = dataclasses.replace(CONFIG, init=f"jaxcal:{tmp_path / 'first'}", learning_rate=1e-4)
+    _, _, state = train.create_train_state(config, key=jax.random.key(1), total_steps=4)
+    trained = _final_state(tmp_path / "first")["model"]
+    assert jax.tree.structure(state.model) == jax.tree.structure(trained)
+    for x, y in zip(jax.tree.leaves(state.model), jax.tree.leaves(trained), strict=True):
+        np.testing.assert_array_equal(x, y)
+    assert int(state.step) == 0  # a new run: new schedule, new optimizer state
+    with pytest.raises(ValueError, match=r"differs in \['width'\]"):
+        train.create_train_state(
+            dataclasses.replace(config, width=8), key=jax.random.key(1), total_steps=4
+        )
+
+
 def test_a_fixed_batch_is_overfit():
     # The same step number draws the same cameras: repeating it must drive the loss down.
     mesh = train.make_mesh()
