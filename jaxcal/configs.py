@@ -130,38 +130,34 @@ PRESETS = {
     # Zhuang et al. 2019, Sec. IV-C: 320x960, batch 40, Adam 1e-3, L1 weight 1.0 per parameter,
     # 6 epochs of 10 synthetic images per source image.
     "paper": TrainConfig(preset="paper"),
-    # Two CPU cores, about two hours: ~80K synthetic images. The budget is images seen, so the
-    # choice is what buys the most of them without losing what the task needs:
-    # - ResNet-34's depth and layout at half width (32): a quarter of the FLOPs, ~3.5x the
-    #   images/s of width 64 (measured 4.1 vs 1.1 img/s on a loaded 2-core CPU); 5.3M
-    #   parameters are plenty for four numbers, and no ImageNet weights exist at any width here;
-    # - 128x384 (1:3, 0.16x the paper's pixels): 96x288 would again almost halve the cost, but
-    #   the principal point must be found to ~1 % of the width (4 px here) and the barrel
-    #   curvature of short segments fades first when the image shrinks;
-    # - sources rendered at half KITTI size, 188x622, 2000 views (1000 street scenes x 2):
-    #   rendering costs a quarter of full size, and the crop of the narrowest camera (f = 1.8)
-    #   is still ~200 px wide for 384 output pixels; every source is drawn ~40 times, each time
-    #   with a fresh camera;
-    # - batch 16 = 8 sources x 2 cameras, Adam at the paper's 1e-3 with 200 warmup steps and a
-    #   cosine decay to 0 at step 5000 (4 epochs of 10 images per source): in a fixed budget
-    #   the decay buys the final accuracy that a constant rate leaves on the table.
+    # Two CPU cores, about two hours. From scratch (no ImageNet weights here) the budget that
+    # matters is images seen, so the preset buys as many as it can:
+    # - ResNet-34's depth and layout at a quarter width (16) on 64x192 inputs (1:3, KITTI's
+    #   aspect): measured ~80 img/s per core, against ~7 for width 32 at 128x384. The first
+    #   design (width 32, 128x384) was trained for 1650 steps (26K images) and had learnt almost
+    #   nothing (median relative error lam 0.41, f 0.13: a constant guess gives 0.46, 0.15), so
+    #   the resolution went down for eleven times the images; lens curvature is a
+    #   low-frequency cue and survives the downscale;
+    # - sources rendered at half KITTI size, 188x622, 2000 views (1000 street scenes x 2), each
+    #   giving ~140 synthetic images over the run, each with a fresh camera;
+    # - batch 32 = 16 sources x 2 cameras, Adam at the paper's 1e-3 with 200 warmup steps and a
+    #   cosine decay to 0 over 14 epochs of 10 images per source (8750 steps, 280K images): in a
+    #   fixed budget the decay buys the final accuracy that a constant rate leaves on the table;
+    # - photometric augmentation (jaxcal.augment defaults) for the step from rendered to real.
     "cpu": TrainConfig(
         preset="cpu",
-        width=32,
-        image_hw=(128, 384),
+        width=16,
+        image_hw=(64, 192),
         source_hw=(188, 622),
         source_options=(("n_scenes", 1000), ("views_per_scene", 2)),
-        batch_size=16,
+        batch_size=32,
         variants=2,
-        epochs=4.0,
+        epochs=14.0,
         learning_rate=1e-3,
         lr_schedule="cosine",
         warmup_steps=200,
         val_images=200,
-        val_every_steps=500,
         checkpoint_every_steps=250,
-        # The renderer's images are clean; real dash-cams add colour casts, noise, blur,
-        # vignetting and JPEG (docs/augment.md: the defaults and why).
         augment=AugmentConfig(),
     ),
     # End to end in well under two minutes: a tiny network on tiny images.
