@@ -130,8 +130,9 @@ PRESETS = {
     # Zhuang et al. 2019, Sec. IV-C: 320x960, batch 40, Adam 1e-3, L1 weight 1.0 per parameter,
     # 6 epochs of 10 synthetic images per source image.
     "paper": TrainConfig(preset="paper"),
-    # Two CPU cores, about two hours. From scratch (no ImageNet weights here) the budget that
-    # matters is images seen, so the preset buys as many as it can:
+    # Two CPU cores, at most two hours (measured: 58 min for DeepSup on one core while MultiTask
+    # trained on the other). From scratch (no ImageNet weights here) the budget that matters is
+    # images seen, so the preset buys as many as it can:
     # - ResNet-34's depth and layout at a quarter width (16) on 64x192 inputs (1:3, KITTI's
     #   aspect): measured ~80 img/s per core, against ~7 for width 32 at 128x384. The first
     #   design (width 32, 128x384) was trained for 1650 steps (26K images) and had learnt almost
@@ -144,6 +145,8 @@ PRESETS = {
     #   cosine decay to 0 over 14 epochs of 10 images per source (8750 steps, 280K images): in a
     #   fixed budget the decay buys the final accuracy that a constant rate leaves on the table;
     # - photometric augmentation (jaxcal.augment defaults) for the step from rendered to real.
+    # What it reaches (jaxcal/assets/MODEL_CARD.md): f median relative error 0.11 (a constant
+    # guess: 0.18); lam, cx, cy not learnt yet.
     "cpu": TrainConfig(
         preset="cpu",
         width=16,

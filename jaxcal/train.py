@@ -42,7 +42,8 @@ seeds never trained on), each warped with a camera drawn from a fixed key, so ev
 sees the same images; it reports median and 90th-percentile relative errors of ``lam``, ``f``,
 ``cx`` and ``cy``.
 
-**The cpu preset** (jaxcal.configs) is what fits two hours on two cores; see its comment there.
+**The cpu preset** (jaxcal.configs) fits in two hours on two cores; its comment says what it
+reaches.
 """
 
 from __future__ import annotations

@@ -9,7 +9,12 @@ import numpy as np
 
 from experiments.calibration import metrics
 
-COLOURS = {"deepsup": "tab:blue", "multitask": "tab:cyan", "handcrafted": "tab:orange"}
+COLOURS = {
+    "deepsup": "tab:blue",
+    "multitask": "tab:cyan",
+    "handcrafted": "tab:orange",
+    "constant": "tab:gray",
+}
 PANELS = (("lam", r"\lambda"), ("f", "f"), ("cx", "c_x"), ("cy", "c_y"))
 # Relative errors are plotted up to this much: beyond, a method is simply wrong.
 X_LIMITS = {"lam": 1.0, "f": 0.5, "cx": 0.1, "cy": 0.1}

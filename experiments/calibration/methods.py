@@ -5,6 +5,9 @@
 vanishing points the focal length, and with it ``lam``; the principal point is the image centre
 (not estimated). An image without enough curves, or without a pair of orthogonal vanishing
 points, has no ``f`` and no ``lam`` (``NaN``).
+
+'Constant' is the floor every method must beat: the centre of each synthesis range for every
+image, which is also what an untrained network predicts (``jaxcal.models``).
 """
 
 from __future__ import annotations
@@ -15,8 +18,17 @@ import numpy as np
 
 from experiments.calibration.networks import MODEL_LABELS, Network, predict_parameters
 
-METHODS = ("deepsup", "multitask", "handcrafted")
-LABELS = MODEL_LABELS | {"handcrafted": "HandCrafted+OVP"}
+METHODS = ("deepsup", "multitask", "handcrafted", "constant")
+LABELS = MODEL_LABELS | {"handcrafted": "HandCrafted+OVP", "constant": "Constant (range centres)"}
+
+
+def constant_parameters(n_images: int) -> np.ndarray:
+    """``(n_images, 4)``: the centres of the paper's ranges of ``(f, cx, cy, lam)``."""
+    from jaxcal.camera import PARAMETER_NAMES
+    from jaxcal.configs import PAPER_RANGES
+
+    centres = {name: 0.5 * (low + high) for name, (low, high) in PAPER_RANGES}
+    return np.tile([centres[n] for n in PARAMETER_NAMES], (n_images, 1))
 
 
 def handcrafted_parameters(images) -> tuple[np.ndarray, dict]:
@@ -59,6 +71,13 @@ def predict(method: str, networks: dict[str, Network], images, *, batch: int = 8
             "available": True,
             "note": note,
             "predictions": predictions,
+            "seconds": time.perf_counter() - started,
+        }
+    if method == "constant":
+        return {
+            "available": True,
+            "note": "the centres of the synthesis ranges",
+            "predictions": constant_parameters(len(images)),
             "seconds": time.perf_counter() - started,
         }
     network = networks[method]
