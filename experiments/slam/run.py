@@ -130,10 +130,20 @@ def run_mapping_jobs(jobs: list[dict], workers: int) -> list[dict]:
         return [future.result() for future in futures]
 
 
+def clear_work(work: Path) -> None:
+    """Remove what an earlier run left in ``work`` (frames, databases, models): COLMAP would
+    otherwise add to them."""
+    for path in [work / "images", work / "sparse"]:
+        shutil.rmtree(path, ignore_errors=True)
+    for path in work.glob("*.db*"):
+        path.unlink()
+
+
 def reconstruct(seq: sequence.Sequence, rows: list[methods.Method], config: SlamConfig, work: Path):
     """Step (2) for every available row: ``({key: [mapping runs]}, {key: verification},
     database summary, timings)``."""
     options = config.colmap
+    clear_work(work)
     image_dir = work / "images"
     names = colmap.write_frames(seq.frames, image_dir)
     guess = methods.division_spec(methods.default_guess(seq.hw), seq.hw, refine=True)
