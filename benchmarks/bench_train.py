@@ -19,6 +19,12 @@ YNNPACK off so that XLA's convolutions run on Eigen: a per-program compiler opti
 ``jaxcal-bf16`` (bf16 compute, float32 parameters); ``--torch-bf16`` adds PyTorch under bf16
 autocast. ``--xla-flags`` sets ``XLA_FLAGS`` before jax loads, for other levers. The last
 output line is one JSON object with every figure.
+
+Measured on the idle 2-core x86 machine (load average 0.5, jax 0.10.2, torch 2.13.0;
+``--sizes 128x384 --rounds 3 --steps 2``, width 64, batch 16), img/s jaxcal / PyTorch: train
+4.70 / 10.58 (0.44x; eigen-conv 0.42x, bf16 0.42x), inference 25.5 / 37.7 (0.68x; eigen-conv
+0.79x, bf16 0.60x). The >= 1.0x target is not met; figures taken under heavy load earlier
+(1.49x train) came from PyTorch suffering more from the contention.
 """
 
 from __future__ import annotations
