@@ -70,7 +70,7 @@ from flax import nnx
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxcal import checkpoints
-from jaxcal.augment import AugmentConfig
+from jaxcal.augment import AugmentConfig, augment
 from jaxcal.configs import PRESETS, TrainConfig, config_from_dict
 from jaxcal.data import loader
 
@@ -227,8 +227,6 @@ def train_step(state: TrainState, batch: dict, *, graphdef, tx, config: TrainCon
     step_key = jax.random.fold_in(state.key, state.step)
     images, labels = synthesize_batch(step_key, batch, config, variants=config.variants)
     if config.augment.enabled:
-        from jaxcal.augment import augment
-
         images = augment(jax.random.fold_in(step_key, 1), images, config=config.augment)
 
     def loss_fn(params):
@@ -807,7 +805,7 @@ def _loop(run: _Run, graphdef, state: TrainState, val_source, show_progress, unt
                         f"step {step}/{run.total_steps} loss {record['loss']:.4f} "
                         f"{record['images_per_s']:.1f} img/s"
                     )
-                pending, window_start, window_images = [], time.perf_counter(), 0
+                pending, window_images = [], 0
             if run.validation_due(step):
                 last_val = _validation_record(
                     run, step, validate(eval_fn, state.model, val_set, mesh)
