@@ -146,6 +146,7 @@ def create_model_from_config(config: dict, *, rngs: nnx.Rngs | None = None):
             stage_sizes=tuple(config.get("stage_sizes", models.RESNET34_STAGES)),
             head_features=config.get("head_features"),
             ranges=ranges,
+            distortion_target=config.get("distortion_target", "lam"),
             compute_dtype=config.get("compute_dtype", "float32"),
             rngs=nnx.Rngs(0) if rngs is None else rngs,
         )

@@ -36,7 +36,11 @@ class TrainConfig:
     init: str | None = None  # torchvision:PATH (the backbone) | jaxcal:PATH (the network)
     image_hw: tuple[int, int] = (320, 960)  # network input
     source_hw: tuple[int, int] = KITTI_HW  # calibrated source images fed to the synthesis
+    # Focal length f_px / W of the rendered streets sources, every split (None: KITTI's 0.58).
+    # Wider sources make more of the paper's (f, lam) box feasible (jaxcal.synth).
+    source_focal: float | None = None
     ranges: tuple = PAPER_RANGES
+    distortion_target: str = "lam"  # lam | lam_image: what the distortion head regresses (models)
     data: str = "streets"  # streets | kitti:DIR | folder:DIR
     source_records: int | None = None  # use only the first N training sources (None: all)
     source_options: tuple = ()  # (name, value) pairs for the training split's make_source
@@ -96,6 +100,14 @@ class TrainConfig:
             raise ValueError(f"loss_scale must be range or none, got {self.loss_scale!r}")
         if len(self.stage_sizes) != 4 or min(self.stage_sizes) < 1:
             raise ValueError(f"stage_sizes must be 4 positive block counts, got {self.stage_sizes}")
+        if self.distortion_target not in ("lam", "lam_image"):
+            raise ValueError(
+                f"distortion_target must be lam or lam_image, got {self.distortion_target!r}"
+            )
+        if self.source_focal is not None and not 0.05 <= self.source_focal <= 5.0:
+            raise ValueError(f"source_focal must be in [0.05, 5], not {self.source_focal}")
+        if self.source_focal is not None and self.data != "streets":
+            raise ValueError(f"source_focal applies to rendered streets only, not {self.data!r}")
         if self.width < 1 or self.val_images < 1:
             raise ValueError("width and val_images must be positive")
         return self
@@ -151,7 +163,9 @@ PRESETS = {
         preset="cpu",
         width=16,
         image_hw=(64, 192),
-        source_hw=(188, 622),
+        source_hw=(320, 830),
+        source_focal=0.35,
+        distortion_target="lam_image",
         source_options=(("n_scenes", 1000), ("views_per_scene", 2)),
         batch_size=32,
         variants=2,

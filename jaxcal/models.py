@@ -42,6 +42,16 @@ already spans a large part of the image (the centre is a global property — the
 the distortion is symmetric), while its stride-16 grid (20 x 60 cells at 320 x 960) is twice as
 fine as ``layer4``'s, which matters for a quantity whose whole range is +-5 % of the width.
 MultiTask (the paper's baseline): one head on ``layer4`` predicting all four.
+
+**What the distortion output regresses** (``distortion_target``). The pixels show distortion in
+image units: a point at ``u = (x - cx_px) / W`` moves by the factor ``1 / (1 + (lam / f**2)
+|u|**2)``, so the same ``lam`` bends a narrow view (large ``f``) far less than a wide one.
+``"lam"`` (the paper's) regresses ``lam`` itself, which asks one head to multiply what it sees
+by ``f**2`` — a product it must learn from L1 alone. ``"lam_image"`` regresses the visible
+``lam_image = lam / f**2`` (:func:`lam_image`, range :data:`LAM_IMAGE_RANGE`) and returns
+``lam = lam_image * f**2`` from the network's own ``f``; the training loss then supervises both
+``lam_image`` and ``lam``. Either way the output dict has ``cx, cy, f, lam`` (plus
+``lam_image`` for the second).
 """
 
 from __future__ import annotations
@@ -62,6 +72,16 @@ PAPER_RANGES = {"f": (0.6, 1.8), "cx": (0.45, 0.55), "cy": (0.45, 0.55), "lam": 
 IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 RESNET34_STAGES = (3, 4, 6, 3)
+DISTORTION_TARGETS = ("lam", "lam_image")
+# Normalization range of lam / f**2 (the model docstring): the paper's box spans [-2.8, 0], but
+# feasibility keeps 95 % of the synthetic cameras above -0.72 (KITTI-like sources) or -1.17 (the
+# cpu preset's 110-degree sources).
+LAM_IMAGE_RANGE = (-1.0, 0.0)
+
+
+def lam_image(lam, f):
+    """The division coefficient on the plane normalized by the image width: ``lam / f**2``."""
+    return lam / f**2
 
 
 def variance_scaling(scale: float, mode: str, distribution: str):
@@ -309,9 +329,16 @@ class _CalibrationNetwork(nnx.Module):
         stage_sizes: Sequence[int] = RESNET34_STAGES,
         head_features: int | None = None,
         ranges: dict | None = None,
+        distortion_target: str = "lam",
         dtype=None,
         rngs: nnx.Rngs,
     ):
+        if distortion_target not in DISTORTION_TARGETS:
+            raise ValueError(
+                f"distortion_target must be one of {DISTORTION_TARGETS}, got {distortion_target!r}"
+            )
+        self.distortion_name = distortion_target
+        ranges = {**PAPER_RANGES, **(ranges or {}), "lam_image": LAM_IMAGE_RANGE}
         self.backbone = ResNet(stage_sizes=stage_sizes, width=width, dtype=dtype, rngs=rngs)
         features = self.backbone.stage_features[2] if head_features is None else head_features
         make_head = functools.partial(
@@ -327,32 +354,40 @@ class _CalibrationNetwork(nnx.Module):
     def _build_heads(self, make_head, layer3_features: int, layer4_features: int):
         raise NotImplementedError
 
+    def _with_lam(self, outputs: dict) -> dict:
+        """``lam`` from ``lam_image`` and ``f`` when the network regresses ``lam_image``."""
+        if self.distortion_name == "lam_image":
+            outputs["lam"] = outputs["lam_image"] * outputs["f"] ** 2
+        return outputs
+
 
 class DeepSup(_CalibrationNetwork):
     """The paper's network: ``(cx, cy)`` supervised at ``layer3``, ``(f, lam)`` at ``layer4``."""
 
     def _build_heads(self, make_head, layer3_features, layer4_features):
         self.principal_point_head = make_head(layer3_features, ("cx", "cy"))
-        self.focal_distortion_head = make_head(layer4_features, ("f", "lam"))
+        self.focal_distortion_head = make_head(layer4_features, ("f", self.distortion_name))
 
     def __call__(self, images, train: bool | None = None) -> dict[str, jax.Array]:
         flag = _eval_flag(train)
         features = self.backbone(images, flag)
-        return {
-            **self.principal_point_head(features["layer3"], flag),
-            **self.focal_distortion_head(features["layer4"], flag),
-        }
+        return self._with_lam(
+            {
+                **self.principal_point_head(features["layer3"], flag),
+                **self.focal_distortion_head(features["layer4"], flag),
+            }
+        )
 
 
 class MultiTask(_CalibrationNetwork):
     """The paper's baseline: all four parameters from ``layer4``."""
 
     def _build_heads(self, make_head, layer3_features, layer4_features):
-        self.calibration_head = make_head(layer4_features, PARAMETER_NAMES)
+        self.calibration_head = make_head(layer4_features, ("cx", "cy", "f", self.distortion_name))
 
     def __call__(self, images, train: bool | None = None) -> dict[str, jax.Array]:
         flag = _eval_flag(train)
-        return self.calibration_head(self.backbone(images, flag)["layer4"], flag)
+        return self._with_lam(self.calibration_head(self.backbone(images, flag)["layer4"], flag))
 
 
 MODELS = {"deepsup": DeepSup, "multitask": MultiTask}
@@ -365,6 +400,7 @@ def create_model(
     stage_sizes: Sequence[int] = RESNET34_STAGES,
     head_features: int | None = None,
     ranges: dict | None = None,
+    distortion_target: str = "lam",
     compute_dtype: str = "float32",
     rngs: nnx.Rngs,
 ):
@@ -379,6 +415,7 @@ def create_model(
         stage_sizes=tuple(stage_sizes),
         head_features=head_features,
         ranges=ranges,
+        distortion_target=distortion_target,
         dtype=dtype,
         rngs=rngs,
     )

@@ -5,7 +5,7 @@ What one step does (all inside one ``jax.jit``, the state donated):
     key = fold_in(run_key, step)
     images, cameras = jaxcal.synthesize(key, uint8 sources, K, out_hw, variants=...)  # on device
     predictions = model(images, train=True)        # DeepSup or MultiTask (jaxcal.models)
-    loss = sum over (cx, cy, f, lam) of mean |prediction - label| / range width
+    loss = sum over (cx, cy, f, lam[, lam_image]) of mean |prediction - label| / range width
     Adam update (optax)
 
 The jit boundary is functional (flax's NNX performance guidance): the model is split once into a
@@ -69,10 +69,11 @@ import optax
 from flax import nnx
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from jaxcal import checkpoints
+from jaxcal import checkpoints, models
 from jaxcal.augment import AugmentConfig, augment
 from jaxcal.configs import PRESETS, TrainConfig, config_from_dict
 from jaxcal.data import loader
+from jaxcal.synth import centred_intrinsics
 
 PARAMETER_NAMES = ("cx", "cy", "f", "lam")
 DATA_AXIS = "data"
@@ -129,6 +130,8 @@ def make_optimizer(config: TrainConfig, total_steps: int) -> optax.GradientTrans
 
 
 # What must agree for a jaxcal checkpoint's weights to initialize a run.
+# ``distortion_target`` is not among them: the layers are the same, and a network trained on one
+# target is a fair starting point for the other.
 ARCHITECTURE_KEYS = ("model", "width", "stage_sizes", "head_features", "ranges")
 
 
@@ -211,10 +214,15 @@ def synthesize_batch(key, batch: dict, config: TrainConfig, *, variants: int):
 
 
 def l1_losses(predictions: dict, labels: dict, config: TrainConfig) -> dict:
-    """Per-parameter mean L1 over the batch, in units of the range widths (or raw)."""
-    ranges = config.ranges_dict()
+    """Per-parameter mean L1 over the batch, in units of the range widths (or raw); with
+    ``distortion_target="lam_image"`` also on ``lam_image = lam / f**2`` (jaxcal.models)."""
+    ranges = {**config.ranges_dict(), "lam_image": models.LAM_IMAGE_RANGE}
+    names = PARAMETER_NAMES
+    if config.distortion_target == "lam_image":
+        labels = {**labels, "lam_image": models.lam_image(labels["lam"], labels["f"])}
+        names = (*PARAMETER_NAMES, "lam_image")
     losses = {}
-    for name in PARAMETER_NAMES:
+    for name in names:
         error = jnp.abs(predictions[name] - labels[name])
         if config.loss_scale == "range":
             error = error / (ranges[name][1] - ranges[name][0])
@@ -342,6 +350,8 @@ def make_data_source(config: TrainConfig, split: str):
 
     spec = f"streets:{streets_cache_dir()}" if config.data == "streets" else config.data
     options = dict(config.source_options) if split == "train" else {}
+    if config.source_focal is not None:
+        options["K"] = centred_intrinsics(config.source_hw, config.source_focal)
     return data.make_source(spec, split=split, size=config.source_hw, **options)
 
 
@@ -508,7 +518,8 @@ def plot_curves(records: list[dict], out_path: pathlib.Path) -> pathlib.Path | N
     train = [r for r in records if r.get("kind") == "train"]
     val = [r for r in records if r.get("kind") == "val"]
     figure, (left, right) = plt.subplots(1, 2, figsize=(11, 4))
-    for name in ("loss", *(f"l1_{n}" for n in PARAMETER_NAMES)):
+    curves = ("loss", *(f"l1_{n}" for n in (*PARAMETER_NAMES, "lam_image")))
+    for name in (n for n in curves if train and n in train[0]):
         left.plot([r["step"] for r in train], [r[name] for r in train], label=name)
     left.set(xlabel="step", ylabel="L1 (fraction of range)", yscale="log", title="training")
     left.legend()
@@ -865,6 +876,12 @@ def parse_args(argv=None) -> argparse.Namespace:
         help="ResNet blocks per stage (3 4 6 3 = ResNet-34; fewer only for quick tests)",
     )  # fmt: skip
     parser.add_argument("--compute-dtype", choices=("float32", "bfloat16"))
+    parser.add_argument(
+        "--distortion-target",
+        choices=("lam", "lam_image"),
+        help="what the distortion head regresses (jaxcal.models)",
+    )
+    parser.add_argument("--source-focal", type=float, help="f_px / W of rendered sources")
     parser.add_argument("--seed", type=int)
     parser.add_argument("--source-records", type=int, help="train on the first N sources")
     parser.add_argument("--val-images", type=int)

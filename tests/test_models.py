@@ -185,3 +185,21 @@ def test_max_pool_matches_reduce_window_values_and_gradients(shape):
     ]
     # Continuous inputs have no ties: the gradients agree exactly.
     np.testing.assert_allclose(grads[0], grads[1], atol=1e-6)
+
+
+@pytest.mark.parametrize("name", ["deepsup", "multitask"])
+def test_lam_image_target_returns_lam_from_the_networks_own_f(name):
+    model = models.create_model(name, **SHALLOW, distortion_target="lam_image", rngs=nnx.Rngs(0))
+    images = jax.random.uniform(jax.random.key(2), (3, 32, 96, 3))
+    out = _forward(model, images)
+    assert sorted(out) == ["cx", "cy", "f", "lam", "lam_image"]
+    np.testing.assert_allclose(out["lam"], out["lam_image"] * out["f"] ** 2, rtol=1e-6)
+    # lam_image is the coefficient in width-normalized pixels: u = s * f moves as s does.
+    s = np.array([0.3, -0.2])
+    f, lam = 1.4, -0.6
+    u = s * f
+    np.testing.assert_allclose(
+        u / (1 + models.lam_image(lam, f) * u @ u), f * s / (1 + lam * s @ s), rtol=1e-12
+    )
+    with pytest.raises(ValueError, match="distortion_target"):
+        models.create_model(name, **SHALLOW, distortion_target="k1", rngs=nnx.Rngs(0))

@@ -358,3 +358,28 @@ def test_cli_bad_input_is_one_line(tmp_path, capsys):
     code = train.main(["--preset", "smoke", "--batch-size", "5", "--workdir", str(tmp_path)])
     err = capsys.readouterr().err.strip()
     assert code == 2 and err.count("\n") == 0 and "multiple of variants" in err
+
+
+def test_lam_image_loss_supervises_lam_over_f_squared():
+    config = dataclasses.replace(CONFIG, distortion_target="lam_image")
+    labels = {"cx": np.array([0.5]), "cy": np.array([0.5]), "f": np.array([1.2]),
+              "lam": np.array([-0.72])}  # fmt: skip
+    predictions = {**labels, "lam": np.array([-0.72]), "lam_image": np.array([-0.4])}
+    losses = train.l1_losses(predictions, labels, config)
+    # label lam / f^2 = -0.5; range (-1, 0) has width 1
+    np.testing.assert_allclose(float(losses["lam_image"]), 0.1, rtol=1e-6)
+    assert float(losses["lam"]) == 0.0
+    assert "lam_image" not in train.l1_losses(predictions, labels, CONFIG)
+
+
+def test_source_focal_sets_the_rendered_intrinsics_of_every_split(tmp_path, monkeypatch):
+    monkeypatch.setenv("JAXCAL_CACHE", str(tmp_path))
+    config = dataclasses.replace(CONFIG, source_focal=0.35, source_hw=(40, 120))
+    for split in ("train", "val"):
+        source = train.make_data_source(config, split)
+        np.testing.assert_allclose(np.asarray(source.K)[0, 0], 0.35 * 120)
+        np.testing.assert_allclose(np.asarray(source.K)[:2, 2], (59.5, 19.5))
+    with pytest.raises(ValueError, match="source_focal"):
+        dataclasses.replace(CONFIG, source_focal=0.0).validate()
+    with pytest.raises(ValueError, match="streets only"):
+        dataclasses.replace(CONFIG, source_focal=0.4, data="folder:x").validate()
