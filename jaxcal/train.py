@@ -738,7 +738,8 @@ def train_and_evaluate(
 
     config.validate()
     workdir = pathlib.Path(workdir)
-    workdir.mkdir(parents=True, exist_ok=True)
+    # resolve(): a workdir that is a symlink to a folder not made yet (runs kept on another disk)
+    workdir.resolve().mkdir(parents=True, exist_ok=True)
     primary = jax.process_index() == 0
     console = Console(stderr=True, log_path=False, quiet=not primary)
     manager = checkpoints.open_manager(

@@ -77,6 +77,9 @@ def test_relative_errors_and_percentiles_by_hand():
     np.testing.assert_allclose(per_image["cx"], [0.0, 0.1, 0.0, 0.2], atol=1e-12)
     np.testing.assert_allclose(per_image["lam"], [0.5, 0.0, math.inf, 0.25], atol=1e-12)
     np.testing.assert_allclose(per_image["lam_abs"], [0.2, 0.0, math.inf, 0.1], atol=1e-12)
+    # lam / f^2: -0.2 / 1.21 against -0.4; -0.4 / 0.64 against -0.4; -0.5 against -0.4
+    expected = [abs(-0.2 / 1.21 + 0.4) / 0.4, abs(-0.4 / 0.64 + 0.4) / 0.4, math.inf, 0.25]
+    np.testing.assert_allclose(per_image["lam_image"], expected, atol=1e-12)
     summary = metrics.summarize(per_image)
     # 'lower' order statistics of 4 values: the median is the 2nd smallest, p90 the 3rd.
     assert summary["f"] == {

@@ -383,3 +383,11 @@ def test_source_focal_sets_the_rendered_intrinsics_of_every_split(tmp_path, monk
         dataclasses.replace(CONFIG, source_focal=0.0).validate()
     with pytest.raises(ValueError, match="streets only"):
         dataclasses.replace(CONFIG, source_focal=0.4, data="folder:x").validate()
+
+
+def test_workdir_may_be_a_symlink_to_a_folder_not_made_yet(tmp_path):
+    link = tmp_path / "runs" / "link"
+    link.parent.mkdir()
+    link.symlink_to(tmp_path / "elsewhere" / "run")
+    _run(link, until_step=1)
+    assert (tmp_path / "elsewhere" / "run" / "config.json").exists()

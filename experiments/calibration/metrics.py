@@ -4,7 +4,9 @@
 (the hand-crafted estimator finds too few curves, or no orthogonal vanishing points for ``f`` and
 hence ``lam``) is an infinite error: it counts in the CDF's denominator and never under its
 curve. Synthetic labels with ``lam`` near 0 make its relative error large whatever the estimate,
-so the absolute error ``|lam - lam_true|`` is reported beside it.
+so the absolute error ``|lam - lam_true|`` is reported beside it, and so is the relative error
+of ``lam / f**2`` (``lam_image``), the distortion the pixels show in width-normalized image units:
+it says whether a method sees the bending, apart from whether it knows ``f``.
 """
 
 from __future__ import annotations
@@ -13,8 +15,8 @@ import numpy as np
 
 from jaxcal.camera import PARAMETER_NAMES
 
-# The order of the paper's Fig. 7 panels, and the extra absolute lam error.
-REPORTED = ("lam", "f", "cx", "cy", "lam_abs")
+# The order of the paper's Fig. 7 panels, then the absolute lam error and the lam / f**2 error.
+REPORTED = ("lam", "f", "cx", "cy", "lam_abs", "lam_image")
 PERCENTILES = (50, 90)
 
 
@@ -34,6 +36,11 @@ def errors(predictions: np.ndarray, labels: np.ndarray) -> dict[str, np.ndarray]
     for i, name in enumerate(PARAMETER_NAMES):
         out[name] = np.where(np.isnan(predictions[:, i]), np.inf, relative[:, i])
     out["lam_abs"] = np.where(np.isnan(predictions[:, 3]), np.inf, difference[:, 3])
+    lam_image = predictions[:, 3] / predictions[:, 0] ** 2
+    true_lam_image = labels[:, 3] / labels[:, 0] ** 2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        relative_image = np.abs(lam_image - true_lam_image) / np.abs(true_lam_image)
+    out["lam_image"] = np.where(np.isnan(lam_image), np.inf, relative_image)
     return out
 
 

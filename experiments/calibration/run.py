@@ -104,11 +104,11 @@ def markdown_table(results: dict) -> str:
     parts = []
     for test_set in results["test_sets"].values():
         parts.append(f"### {test_set['name']} ({test_set['images']} images)\n")
-        header = "| Method | lam | f | cx | cy | abs. lam error | f, lam missing |"
-        parts += [header, "| --- | --- | --- | --- | --- | --- | --- |"]
+        header = "| Method | lam | f | cx | cy | abs. lam error | lam / f^2 | f, lam missing |"
+        parts += [header, "| --- | --- | --- | --- | --- | --- | --- | --- |"]
         for row in test_set["methods"].values():
             if not row["available"]:
-                parts.append(f"| {row['label']} | unavailable: {row['note']} | | | | | |")
+                parts.append(f"| {row['label']} | unavailable: {row['note']} | | | | | | |")
                 continue
             missing = row["summary"]["f"]["failures"], row["summary"]["lam"]["failures"]
             cells = " | ".join(_cell(row, n) for n in metrics.REPORTED)
@@ -117,7 +117,8 @@ def markdown_table(results: dict) -> str:
     note = (
         "Relative errors |p - p_true| / |p_true|, median / 90th percentile; 'fail' where that "
         "percentile falls on images the method could not estimate; 'abs. lam error' is "
-        "|lam - lam_true|."
+        "|lam - lam_true|; 'lam / f^2' is the relative error of the distortion in image units "
+        "(what the pixels show, apart from the focal length)."
     )
     return "\n".join(parts) + "\n" + note + "\n"
 
