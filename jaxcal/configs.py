@@ -151,14 +151,20 @@ PRESETS = {
     #   nothing (median relative error lam 0.41, f 0.13: a constant guess gives 0.46, 0.15), so
     #   the resolution went down for eleven times the images; lens curvature is a
     #   low-frequency cue and survives the downscale;
-    # - sources rendered at half KITTI size, 188x622, 2000 views (1000 street scenes x 2), each
-    #   giving ~140 synthetic images over the run, each with a fresh camera;
+    # - sources rendered at 320x830 with f_px / W = 0.35 (110 degrees across), 2000 views (1000
+    #   street scenes x 2), each giving ~140 synthetic images over 14 epochs with fresh cameras:
+    #   from KITTI-like sources no camera with f < 0.64 is feasible, and KITTI's own camera
+    #   (f 0.58, lam -0.39) needs f >= 0.78; from these, 96 % of the paper's box is reachable
+    #   (docs/synthesis.md);
+    # - the distortion head regresses lam_image = lam / f**2, what the pixels show (jaxcal.models):
+    #   in an A/B from the same start it reached a lower lam error than regressing lam;
     # - batch 32 = 16 sources x 2 cameras, Adam at the paper's 1e-3 with 200 warmup steps and a
     #   cosine decay to 0 over 14 epochs of 10 images per source (8750 steps, 280K images): in a
     #   fixed budget the decay buys the final accuracy that a constant rate leaves on the table;
+    #   the shipped model went on with --init jaxcal:RUN --epochs 25 (another 500K images);
     # - photometric augmentation (jaxcal.augment defaults) for the step from rendered to real.
-    # What it reaches (jaxcal/assets/MODEL_CARD.md): f median relative error 0.11 (a constant
-    # guess: 0.18); lam, cx, cy not learnt yet.
+    # What it reaches (jaxcal/assets/MODEL_CARD.md): absolute lam error 0.16 (a constant guess:
+    # 0.25), f median relative error 0.10-0.15; the principal point is not learnt.
     "cpu": TrainConfig(
         preset="cpu",
         width=16,
