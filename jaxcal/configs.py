@@ -11,10 +11,12 @@ from __future__ import annotations
 import dataclasses
 import math
 
+from jaxcal import models
 from jaxcal.augment import AugmentConfig
 
-# The paper's synthesis ranges (DESIGN.md), in the normalized convention of the output image.
-PAPER_RANGES = (("f", (0.6, 1.8)), ("cx", (0.45, 0.55)), ("cy", (0.45, 0.55)), ("lam", (-1.0, 0.0)))
+# The paper's synthesis ranges (DESIGN.md), in the normalized convention of the output image, as
+# hashable (name, (low, high)) pairs for the frozen config.
+PAPER_RANGES = tuple(models.PAPER_RANGES.items())
 KITTI_HW = (375, 1242)
 
 
@@ -100,9 +102,10 @@ class TrainConfig:
             raise ValueError(f"loss_scale must be range or none, got {self.loss_scale!r}")
         if len(self.stage_sizes) != 4 or min(self.stage_sizes) < 1:
             raise ValueError(f"stage_sizes must be 4 positive block counts, got {self.stage_sizes}")
-        if self.distortion_target not in ("lam", "lam_image"):
+        if self.distortion_target not in models.DISTORTION_TARGETS:
             raise ValueError(
-                f"distortion_target must be lam or lam_image, got {self.distortion_target!r}"
+                f"distortion_target must be one of {models.DISTORTION_TARGETS}, "
+                f"got {self.distortion_target!r}"
             )
         if self.source_focal is not None and not 0.05 <= self.source_focal <= 5.0:
             raise ValueError(f"source_focal must be in [0.05, 5], not {self.source_focal}")

@@ -879,7 +879,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     parser.add_argument("--compute-dtype", choices=("float32", "bfloat16"))
     parser.add_argument(
         "--distortion-target",
-        choices=("lam", "lam_image"),
+        choices=models.DISTORTION_TARGETS,
         help="what the distortion head regresses (jaxcal.models)",
     )
     parser.add_argument("--source-focal", type=float, help="f_px / W of rendered sources")

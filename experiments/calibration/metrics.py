@@ -14,6 +14,7 @@ from __future__ import annotations
 import numpy as np
 
 from jaxcal.camera import PARAMETER_NAMES
+from jaxcal.models import lam_image
 
 # The order of the paper's Fig. 7 panels, then the absolute lam error and the lam / f**2 error.
 REPORTED = ("lam", "f", "cx", "cy", "lam_abs", "lam_image")
@@ -36,11 +37,11 @@ def errors(predictions: np.ndarray, labels: np.ndarray) -> dict[str, np.ndarray]
     for i, name in enumerate(PARAMETER_NAMES):
         out[name] = np.where(np.isnan(predictions[:, i]), np.inf, relative[:, i])
     out["lam_abs"] = np.where(np.isnan(predictions[:, 3]), np.inf, difference[:, 3])
-    lam_image = predictions[:, 3] / predictions[:, 0] ** 2
-    true_lam_image = labels[:, 3] / labels[:, 0] ** 2
     with np.errstate(divide="ignore", invalid="ignore"):
-        relative_image = np.abs(lam_image - true_lam_image) / np.abs(true_lam_image)
-    out["lam_image"] = np.where(np.isnan(lam_image), np.inf, relative_image)
+        predicted_image = lam_image(predictions[:, 3], predictions[:, 0])
+        true_image = lam_image(labels[:, 3], labels[:, 0])
+        relative_image = np.abs(predicted_image - true_image) / np.abs(true_image)
+    out["lam_image"] = np.where(np.isnan(predicted_image), np.inf, relative_image)
     return out
 
 
