@@ -14,17 +14,30 @@ Rounds alternate between the two so that load from other processes on a shared m
 both alike; the figure is the median over rounds, and the spread (min-max over rounds) is
 printed next to it.
 
-Variants (``--variants``): ``jaxcal`` (float32, XLA's defaults), ``jaxcal-eigen-conv`` (float32,
-YNNPACK off so that XLA's convolutions run on Eigen: a per-program compiler option),
-``jaxcal-bf16`` (bf16 compute, float32 parameters); ``--torch-bf16`` adds PyTorch under bf16
-autocast. ``--xla-flags`` sets ``XLA_FLAGS`` before jax loads, for other levers. The last
-output line is one JSON object with every figure.
+Variants (``--variants``): ``jaxcal`` (float32, jaxcal's compiler options,
+:mod:`jaxcal.compilation`: YNNPACK keeps the reductions, the convolutions run on Eigen),
+``jaxcal-xla-default`` (XLA's defaults: YNNPACK takes the convolutions too), ``jaxcal-ynn-off``,
+``jaxcal-onednn``, ``jaxcal-bf16`` (bf16 compute, float32 parameters); ``--torch-bf16`` adds
+PyTorch under bf16 autocast. ``--xla-flags`` sets ``XLA_FLAGS`` before jax loads, for other
+levers. The last output line is one JSON object with every figure.
 
-Measured on the idle 2-core x86 machine (load average 0.5, jax 0.10.2, torch 2.13.0;
-``--sizes 128x384 --rounds 3 --steps 2``, width 64, batch 16), img/s jaxcal / PyTorch: train
-4.70 / 10.58 (0.44x; eigen-conv 0.42x, bf16 0.42x), inference 25.5 / 37.7 (0.68x; eigen-conv
-0.79x, bf16 0.60x). The >= 1.0x target is not met; figures taken under heavy load earlier
-(1.49x train) came from PyTorch suffering more from the contention.
+Measured on the 2-core x86 machine with nothing else running (jax 0.10.2, torch 2.13.0;
+``--sizes 128x384 320x960 --rounds 3 --steps 2 --variants jaxcal jaxcal-xla-default jaxcal-bf16
+--with-synthesis``, width 64), img/s jaxcal / PyTorch and the ratio:
+
+- 128x384, batch 16: train 6.86 / 9.64 (0.71x; XLA's defaults 0.45x, bf16 0.63x, with the
+  on-device synthesis 0.70x); inference 26.7 / 33.0 (0.81x; XLA's defaults 0.59x).
+- 320x960, batch 4: train 0.76 / 1.09 (0.70x; XLA's defaults 0.46x, with synthesis 0.75x);
+  inference 4.50 / 5.06 (0.89x; XLA's defaults 0.73x).
+
+Where the rest goes (a profile of the train step at 128x384, ``jax.profiler`` thunk times): of
+2.4 s per step, about 0.74 s are the transposes XLA inserts in front of each Eigen
+weight-gradient convolution (the activation to channels-major, the batch minor), fused with the
+recomputed BatchNorm and ReLU: such a fused transpose runs 5x slower than a plain one (8.5 vs
+1.6 ms for a 16x32x96x64 tensor). Neither an optimization barrier nor XLA's flags kept the
+fusion apart; YNNPACK's element-wise fusions do, but cost more elsewhere (0.63x). Writing the
+weight gradient as GEMMs (nine shifted taps, or one im2col) was 3-4x slower than Eigen's.
+The >= 1.0x target is not met.
 """
 
 from __future__ import annotations
@@ -48,7 +61,7 @@ def parse_args(argv=None):
     parser.add_argument("--steps", type=int, default=3, help="timed steps per round")
     parser.add_argument("--xla-flags", default=None, help="XLA_FLAGS for jax (set before import)")
     parser.add_argument(
-        "--variants", nargs="+", default=["jaxcal", "jaxcal-eigen-conv", "jaxcal-bf16"],
+        "--variants", nargs="+", default=["jaxcal", "jaxcal-xla-default", "jaxcal-bf16"],
         help="jaxcal configurations to time (see JAX_VARIANTS)",
     )  # fmt: skip
     parser.add_argument(
@@ -69,7 +82,7 @@ import numpy as np  # noqa: E402
 import optax  # noqa: E402
 from flax import nnx  # noqa: E402
 
-from jaxcal import checkpoints, models  # noqa: E402
+from jaxcal import checkpoints, compilation, models  # noqa: E402
 
 NAMES = ("cx", "cy", "f", "lam")
 
@@ -79,11 +92,19 @@ NAMES = ("cx", "cy", "f", "lam")
 
 # jaxcal variants: (compute dtype, XLA compiler options of the jitted programs).
 JAX_VARIANTS = {
-    "jaxcal": ("float32", None),
-    # YNNPACK off: XLA's convolutions go back to Eigen (the weight-gradient shape YNNPACK gets,
-    # the batch as the contraction, is its slow case).
-    "jaxcal-eigen-conv": ("float32", {"xla_cpu_experimental_ynn_fusion_type": ""}),
-    "jaxcal-bf16": ("bfloat16", None),
+    # jaxcal's own options (jaxcal.compilation): YNNPACK keeps the reductions, the convolutions
+    # go to Eigen.
+    "jaxcal": ("float32", compilation.compiler_options()),
+    "jaxcal-bf16": ("bfloat16", compilation.compiler_options()),
+    # XLA's defaults: YNNPACK takes the convolutions too (its weight gradient is the slow case).
+    "jaxcal-xla-default": ("float32", None),
+    # YNNPACK off: Eigen convolutions, XLA's own reductions (slow over the batch axes).
+    "jaxcal-ynn-off": ("float32", {"xla_cpu_experimental_ynn_fusion_type": ""}),
+    # as jaxcal, the convolutions through oneDNN.
+    "jaxcal-onednn": (
+        "float32",
+        {**(compilation.compiler_options() or {}), "xla_cpu_use_onednn": True},
+    ),
 }
 
 

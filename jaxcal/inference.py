@@ -20,11 +20,11 @@ from __future__ import annotations
 import math
 import pathlib
 
-import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from jaxcal import compilation
 from jaxcal.camera import PARAMETER_NAMES, Camera, aspect_crop_box
 
 DEFAULT_CHECKPOINT = pathlib.Path(__file__).resolve().parent / "assets" / "model.safetensors"
@@ -135,7 +135,7 @@ class Predictor:
         self.net_hw = tuple(int(v) for v in config["image_hw"])
         self._graphdef, self._state = nnx.split(model)
         self.traces = 0
-        self._predict = jax.jit(self._traced_predict)
+        self._predict = compilation.jit(self._traced_predict)
 
     def _traced_predict(self, state, images):
         self.traces += 1  # runs only while tracing: counts compilations

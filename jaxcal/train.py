@@ -69,7 +69,7 @@ import optax
 from flax import nnx
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from jaxcal import checkpoints, models
+from jaxcal import checkpoints, compilation, models
 from jaxcal.augment import AugmentConfig, augment
 from jaxcal.configs import PRESETS, TrainConfig, config_from_dict
 from jaxcal.data import loader
@@ -323,13 +323,13 @@ def jit_train_step(graphdef, config: TrainConfig, total_steps: int, mesh: Mesh):
     per run definition, as jax caches compilations per jitted function."""
     tx = make_optimizer(config, total_steps)
     step = functools.partial(train_step, graphdef=graphdef, tx=tx, config=config)
-    return jax.jit(step, donate_argnums=0, out_shardings=replicated(mesh))
+    return compilation.jit(step, donate_argnums=0, out_shardings=replicated(mesh))
 
 
 @functools.lru_cache(maxsize=16)
 def jit_eval_step(graphdef, config: TrainConfig, mesh: Mesh, variants: int):
     step = functools.partial(eval_step, graphdef=graphdef, config=config, variants=variants)
-    return jax.jit(step, out_shardings=replicated(mesh))
+    return compilation.jit(step, out_shardings=replicated(mesh))
 
 
 # ---- data -------------------------------------------------------------------------------------

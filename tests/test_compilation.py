@@ -1,0 +1,51 @@
+"""jaxcal's XLA compiler options: they take effect, and they change no result."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from jaxcal import compilation
+
+
+def conv(x, w):
+    return lax.conv_general_dilated(
+        x, w, (1, 1), "SAME", dimension_numbers=("NHWC", "HWIO", "NHWC")
+    )
+
+
+def conv_bn_loss(x, w):
+    """A convolution, BatchNorm statistics over the batch axes and a ReLU: the ops the options
+    move between libraries."""
+    y = conv(x, w)
+    mean = jnp.mean(y, axis=(0, 1, 2))
+    var = jnp.mean(jnp.square(y - mean), axis=(0, 1, 2))
+    return jnp.sum(jax.nn.relu((y - mean) * lax.rsqrt(var + 1e-5)) ** 2)
+
+
+def test_options_give_the_default_gradients():
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.standard_normal((4, 12, 20, 8)), jnp.float32)
+    w = jnp.asarray(rng.standard_normal((3, 3, 8, 16)) * 0.2, jnp.float32)
+    grad = jax.grad(conv_bn_loss, argnums=(0, 1))
+    ours = compilation.jit(grad)(x, w)
+    default = jax.jit(grad)(x, w)
+    for a, b in zip(ours, default, strict=True):
+        np.testing.assert_allclose(a, b, rtol=2e-4, atol=2e-4 * float(jnp.abs(b).max()))
+
+
+def test_cpu_convolutions_leave_ynnpack():
+    """On CPU the options are on (the pinned jax knows them) and no convolution is handed to
+    YNNPACK, whose weight gradient is the slow case."""
+    assert jax.default_backend() == "cpu"
+    assert compilation.compiler_options() == compilation.CPU_OPTIONS
+
+    def conv_gradients(x, w, dy):  # convolutions only: nothing else YNNPACK could take
+        return jax.vjp(conv, x, w)[1](dy)
+
+    x, w = jnp.zeros((4, 16, 16, 32)), jnp.zeros((3, 3, 32, 32))  # big enough for YNNPACK
+    args = (x, w, x)
+    ours = compilation.jit(conv_gradients).lower(*args).compile().as_text()
+    default = jax.jit(conv_gradients).lower(*args).compile().as_text()
+    assert "convolution" in ours and "__ynn_fusion" not in ours
+    assert "__ynn_fusion" in default
