@@ -146,6 +146,30 @@ def test_synthetic_labels_describe_their_images():
         assert np.mean(np.abs(test_set.images[index].astype(np.float64) - other)) > 3.0
 
 
+def test_street_views_at_the_source_focal(tmp_path):
+    """``source_focal`` renders the test views with that lens: the synthetic images are warps of
+    the street view rendered with ``centred_intrinsics(source_hw, source_focal)``."""
+    from jaxcal.data.streets import StreetsSource
+    from jaxcal.synth import centred_intrinsics
+
+    K = centred_intrinsics(SOURCE_HW, SOURCE_F)
+    test_set = data.synthetic_test_set(
+        n_scenes=1,
+        views_per_scene=1,
+        variants=2,
+        out_hw=OUT_HW,
+        source_hw=SOURCE_HW,
+        source_focal=SOURCE_F,
+        cache_dir=str(tmp_path),
+    )
+    view = StreetsSource("test", size=SOURCE_HW, n_scenes=1, views_per_scene=1, K=K)[0]
+    np.testing.assert_allclose(view["K"], K, rtol=1e-6)
+    assert test_set.info["source_focal"] == SOURCE_F
+    for index in range(2):
+        reference = _redistort_reference(view["image"], K, test_set.labels[index], OUT_HW)
+        assert np.mean(np.abs(test_set.images[index] - reference)) < 1.0
+
+
 def test_kitti_ground_truth_is_the_division_model_of_the_calibration_file(kitti_root):
     test_set = data.kitti_test_set(kitti_root, every=1)
     calib = kitti.read_calib_file(kitti_root / "2011_10_03" / "calib_cam_to_cam.txt")
@@ -229,3 +253,6 @@ def test_command_line_errors_are_one_line(tmp_path, capsys):
     code = calibration.main(["--no-synthetic", "--out", str(tmp_path)])
     assert code == 1
     assert capsys.readouterr().err.strip().startswith("error: nothing to evaluate")
+    code = calibration.main(["--source-focal", "0", "--out", str(tmp_path)])
+    assert code == 1
+    assert capsys.readouterr().err.strip() == "error: source_focal must be positive, got 0.0"

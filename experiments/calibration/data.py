@@ -62,6 +62,7 @@ def synthetic_test_set(
     variants: int,
     out_hw: tuple[int, int],
     source_hw: tuple[int, int],
+    source_focal: float | None = None,
     seed: int = 0,
     cache_dir: str | None = None,
     source=None,
@@ -69,8 +70,10 @@ def synthetic_test_set(
 ) -> TestSet:
     """``n_scenes x views_per_scene`` test-split views, ``variants`` random cameras each.
 
-    ``source`` (a data source of ``{"image", "K"}`` records) replaces the streets source; the
-    cameras come from ``jax.random.key(seed)``, one fold per batch of sources."""
+    ``source_focal`` renders the street views with that normalized focal length (a wider lens
+    than the default KITTI-like one, as the ``cpu`` training preset does). ``source`` (a data
+    source of ``{"image", "K"}`` records) replaces the streets source; the cameras come from
+    ``jax.random.key(seed)``, one fold per batch of sources."""
     import jax
 
     from jaxcal.synth import synthesize
@@ -78,9 +81,17 @@ def synthetic_test_set(
     if source is None:
         from jaxcal.data import make_source
 
+        from jaxcal.synth import centred_intrinsics
+
         spec = "streets" if cache_dir is None else f"streets:{cache_dir}"
+        options = {} if source_focal is None else {"K": centred_intrinsics(source_hw, source_focal)}
         source = make_source(
-            spec, split="test", size=source_hw, n_scenes=n_scenes, views_per_scene=views_per_scene
+            spec,
+            split="test",
+            size=source_hw,
+            n_scenes=n_scenes,
+            views_per_scene=views_per_scene,
+            **options,
         )
     warp = jax.jit(functools.partial(synthesize, out_hw=tuple(out_hw), variants=variants))
     key = jax.random.key(seed)
@@ -104,6 +115,7 @@ def synthetic_test_set(
         "source": repr(source),
         "variants": variants,
         "out_hw": list(out_hw),
+        "source_focal": source_focal,
         "seed": seed,
     }
     return TestSet("synthetic", np.concatenate(images), np.concatenate(labels), info)

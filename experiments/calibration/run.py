@@ -31,6 +31,7 @@ class CalibrationConfig:
     variants: int = 5
     out_hw: tuple[int, int] = (320, 960)  # the synthesized images (the paper's network input)
     source_hw: tuple[int, int] = (375, 1242)  # the rendered test views they are made from
+    source_focal: float | None = None  # their focal length (None: KITTI-like, 0.58)
     seed: int = 0
     methods: tuple[str, ...] = methods.METHODS
     checkpoints: tuple[str, ...] = ()
@@ -62,6 +63,8 @@ def check_config(config: CalibrationConfig) -> CalibrationConfig:
     unknown = [m for m in config.methods if m not in methods.METHODS]
     if unknown or not config.methods:
         raise ValueError(f"methods must be some of {list(methods.METHODS)}, got {config.methods}")
+    if config.source_focal is not None and not config.source_focal > 0:
+        raise ValueError(f"source_focal must be positive, got {config.source_focal}")
     if not config.synthetic and not config.kitti:
         raise ValueError("nothing to evaluate: the synthetic set is off and no --kitti DIR given")
     return config
@@ -139,6 +142,7 @@ def run(config: CalibrationConfig, out: Path, argv: list[str], *, synthetic_sour
             variants=config.variants,
             out_hw=config.out_hw,
             source_hw=config.source_hw,
+            source_focal=config.source_focal,
             seed=config.seed,
             cache_dir=config.cache_dir or str(streets_cache_dir()),
             source=synthetic_source,
@@ -191,6 +195,14 @@ def parse_args(argv):
     parser.add_argument("--views", type=int, default=None, help="views per scene (2)")
     parser.add_argument("--variants", type=int, default=None, help="cameras per view (5)")
     parser.add_argument("--seed", type=int, default=None, help="synthesis seed (0)")
+    parser.add_argument(
+        "--source-hw", type=int, nargs=2, default=None, metavar=("H", "W"),
+        help="rendered test views (375 1242)",
+    )  # fmt: skip
+    parser.add_argument(
+        "--source-focal", type=float, default=None,
+        help="their normalized focal length (KITTI-like 0.58); 0.35 is the cpu preset's",
+    )  # fmt: skip
     parser.add_argument("--methods", nargs="+", default=None, choices=methods.METHODS)
     parser.add_argument("--cache", default=None, metavar="DIR", help="streets pool cache")
     return parser.parse_args(argv)
@@ -209,6 +221,8 @@ def config_from_args(args) -> CalibrationConfig:
         "views_per_scene": args.views,
         "variants": args.variants,
         "seed": args.seed,
+        "source_hw": None if args.source_hw is None else tuple(args.source_hw),
+        "source_focal": args.source_focal,
         "methods": None if args.methods is None else tuple(args.methods),
         "cache_dir": args.cache,
     }
