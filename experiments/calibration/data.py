@@ -80,7 +80,6 @@ def synthetic_test_set(
 
     if source is None:
         from jaxcal.data import make_source
-
         from jaxcal.synth import centred_intrinsics
 
         spec = "streets" if cache_dir is None else f"streets:{cache_dir}"
