@@ -134,6 +134,19 @@ def test_undistorted_image_is_straight():
     assert abs(again["k_diag"]) < 0.1 * abs(result["k_diag"])
 
 
+def test_two_pieces_of_one_line_that_merge_into_one_curve():
+    """One straight edge whose contrast fades out in the middle: two curves, merged into one
+    line in the outlier rounds. The estimate keeps the curves its weights belong to (it once
+    indexed the merged set with the unmerged set's weights)."""
+    ys, xs = np.mgrid[0:240, 0:720].astype(np.float64)
+    contrast = np.clip((np.abs(xs - 360) - 20) / 80, 0, 1)
+    image = np.round(120 + 80 * contrast * np.where(ys < 80 + 0.15 * xs, 1, -1)).astype(np.uint8)
+    result = lines.estimate_lambda(image)
+    assert result["n_candidates"] == 2 and result["n_curves"] == 2
+    assert abs(result["k_diag"]) < 0.02  # the edge is straight
+    assert result["residual_px"] < 0.5
+
+
 def test_refines_an_off_centre_distortion_centre():
     hw, f, lam = (480, 640), 0.8, -0.5
     centre = (0.53 * 640, 0.46 * 480)

@@ -514,13 +514,13 @@ def estimate_lambda(
     scale_px = _INITIAL_SCALE_PX * scale
     k = _search_k(curves, weights, scale_px, k_max=k_max, grid=grid)
     for _ in range(max(1, iterations)):
-        curves = _CurveSet(_merge_collinear(curves, k), centre_work, radius_work)
-        residuals = curves.residuals_px2(k)
+        merged = _CurveSet(_merge_collinear(curves, k), centre_work, radius_work)
+        residuals = merged.residuals_px2(k)
         noise_px = max(float(np.sqrt(np.median(residuals))), _MIN_NOISE_PX)
         inliers = residuals <= (_INLIER_PER_NOISE * noise_px) ** 2
-        if inliers.sum() < 2:
+        if inliers.sum() < 2:  # keep the curves the weights belong to
             break
-        weights = inliers.astype(np.float64)
+        curves, weights = merged, inliers.astype(np.float64)
         scale_px = _SCALE_PER_NOISE * noise_px
         k = _search_k(curves, weights, scale_px, k_max=k_max, grid=grid)
     if refine_centre:
