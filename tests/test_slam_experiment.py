@@ -302,9 +302,15 @@ def test_every_available_method_was_mapped_with_its_camera(quick_run):
     (run,) = selfcal["runs"]
     assert selfcal["method"]["refined_by_colmap"] and run["camera_params"] is not None
     assert run["camera_params"][0] != pytest.approx(selfcal["method"]["colmap_camera"]["params"][0])
+    refined = rows["deepsup_refined"]  # DeepSup's camera, the start of COLMAP's refinement
+    (run,) = refined["runs"]
+    assert refined["method"]["refined_by_colmap"] and not deepsup["method"]["refined_by_colmap"]
+    assert refined["method"]["colmap_camera"] == deepsup["method"]["colmap_camera"]
+    assert run["camera_params"][0] != pytest.approx(refined["method"]["colmap_camera"]["params"][0])
     assert rows["multitask"]["runs"] == [] and not rows["multitask"]["method"]["available"]
     assert results["verdict"]["multitask"] == {"available": False}
-    assert set(results["verdict"]["deepsup"]["ahead_of"]) == {"colmap_selfcal", "uncalibrated"}
+    for key in ("deepsup", "deepsup_refined"):
+        assert set(results["verdict"][key]["ahead_of"]) == {"colmap_selfcal", "uncalibrated"}
 
 
 def test_command_line_rejects_a_distortion_outside_the_paper_range(tmp_path, capsys):

@@ -13,6 +13,7 @@ import numpy as np
 COLOURS = {
     "deepsup": "tab:blue",
     "multitask": "tab:cyan",
+    "deepsup_refined": "tab:olive",
     "handcrafted": "tab:orange",
     "ground_truth": "tab:green",
     "colmap_selfcal": "tab:red",

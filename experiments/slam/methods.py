@@ -2,6 +2,9 @@
 
 - ``deepsup``, ``multitask``: jaxcal's network on each of the first ``calib_frames`` frames, the
   per-parameter median (:func:`jaxcal.inference.aggregate_records`, the paper's procedure); fixed.
+- ``deepsup_refined``: DeepSup's calibration as the starting point of COLMAP's self-calibration
+  (the mapper refines ``f`` and ``k`` from it, as in ``colmap_selfcal``): what a good initial
+  guess is worth to bundle adjustment. Not the paper's two-step approach, which fixes the camera.
 - ``handcrafted``: the plumb-line estimator with orthogonal vanishing points ('HandCrafted+OVP',
   the paper's baseline) on the same frames: the median distortion ``k_diag`` and the median focal
   length over the frames whose vanishing points gave one; the focal length falls back to the
@@ -17,6 +20,7 @@
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 
 import numpy as np
@@ -26,10 +30,20 @@ from experiments.slam.colmap import CameraSpec
 from jaxcal.camera import Camera
 
 DEFAULT_FOCAL_FACTOR = 1.2
-METHODS = ("deepsup", "multitask", "handcrafted", "ground_truth", "colmap_selfcal", "uncalibrated")
+METHODS = (
+    "deepsup",
+    "multitask",
+    "deepsup_refined",
+    "handcrafted",
+    "ground_truth",
+    "colmap_selfcal",
+    "uncalibrated",
+)
+NETWORK_METHODS = ("deepsup", "multitask", "deepsup_refined")
 LABELS = {
     "deepsup": "jaxcal DeepSup",
     "multitask": "jaxcal MultiTask",
+    "deepsup_refined": "jaxcal DeepSup, refined by COLMAP",
     "handcrafted": "HandCrafted+OVP",
     "ground_truth": "Ground truth",
     "colmap_selfcal": "COLMAP self-calibration",
@@ -101,6 +115,15 @@ def network_method(network: Network, frames: np.ndarray, calib_frames: int) -> M
     )
 
 
+def refined_method(method: Method, key: str) -> Method:
+    """``method``'s camera as the starting point of COLMAP's refinement of ``f`` and ``k``."""
+    if method.spec is None:
+        return dataclasses.replace(method, key=key)
+    spec = dataclasses.replace(method.spec, refine=True)
+    note = f"{method.note}; COLMAP refines f and k from it"
+    return dataclasses.replace(method, key=key, spec=spec, note=note)
+
+
 def handcrafted_method(frames: np.ndarray, calib_frames: int) -> Method:
     from jaxcal.baselines.lines import estimate_lambda, lam_from_k_diag
 
@@ -168,8 +191,12 @@ def build_methods(
     """The rows ``methods`` (in that order) for ``sequence`` (:class:`experiments.slam.sequence.
     Sequence`)."""
     hw = sequence.hw
+    deepsup = functools.cache(
+        lambda: network_method(networks["deepsup"], sequence.frames, calib_frames)
+    )
     builders = {
-        "deepsup": lambda: network_method(networks["deepsup"], sequence.frames, calib_frames),
+        "deepsup": deepsup,
+        "deepsup_refined": lambda: refined_method(deepsup(), "deepsup_refined"),
         "multitask": lambda: network_method(networks["multitask"], sequence.frames, calib_frames),
         "handcrafted": lambda: handcrafted_method(sequence.frames, calib_frames),
         "ground_truth": lambda: ground_truth_method(sequence.camera, hw),

@@ -100,7 +100,7 @@ def load_sequence(config: SlamConfig, renderer=None) -> sequence.Sequence:
 def _networks(config: SlamConfig) -> dict:
     from experiments.calibration.networks import load_networks
 
-    if not {"deepsup", "multitask"} & set(config.methods):
+    if not set(methods.NETWORK_METHODS) & set(config.methods):
         return {}
     return load_networks(config.checkpoints)
 
@@ -212,7 +212,7 @@ def verdict(table: dict) -> dict:
 
     truth = ate("ground_truth")
     out = {}
-    for key in ("deepsup", "multitask"):
+    for key in methods.NETWORK_METHODS:
         mine = ate(key)
         if mine is None:
             out[key] = {"available": False}
