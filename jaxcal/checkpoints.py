@@ -225,13 +225,14 @@ def _flatten(tree, prefix="") -> dict[str, np.ndarray]:
 
 def export_safetensors(src_path, out_path, *, dtype: str = "bfloat16") -> pathlib.Path:
     """Write the model of ``src_path`` (anything :func:`load_model_for_inference` reads) to one
-    ``.safetensors`` file in ``dtype`` (bfloat16 | float16 | float32), the config JSON in its
-    metadata. Returns the written path."""
+    ``.safetensors`` file in ``dtype`` (bfloat16 | float16 | float32), the config JSON and the
+    training step (:func:`training_step`) in its metadata. Returns the written path."""
     from safetensors.numpy import save_file
 
     if dtype not in _EXPORT_DTYPES:
         raise ValueError(f"dtype must be one of {sorted(_EXPORT_DTYPES)}, got {dtype!r}")
     model, config = load_model_for_inference(src_path)
+    step = training_step(src_path)
     _, state = split_model(model)
     tensors = {
         name: np.asarray(np.asarray(value), dtype=_EXPORT_DTYPES[dtype])
@@ -240,8 +241,29 @@ def export_safetensors(src_path, out_path, *, dtype: str = "bfloat16") -> pathli
     out_path = pathlib.Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     metadata = {"format": EXPORT_FORMAT, "version": str(VERSION), "config": json.dumps(config)}
+    if step is not None:
+        metadata["step"] = str(step)
     save_file(tensors, str(out_path), metadata=metadata)
     return out_path
+
+
+def training_step(path) -> int | None:
+    """The training step of the model at ``path``: the orbax checkpoint's step (the latest for
+    a workdir or manager directory), or the ``step`` an exported file records (``None`` when it
+    records none)."""
+    path = pathlib.Path(path)
+    if path.is_file():
+        from safetensors import safe_open
+
+        with safe_open(str(path), "np") as handle:
+            step = (handle.metadata() or {}).get("step")
+        return None if step is None else int(step)
+    directory, step = _checkpoint_directory(path)
+    manager = open_manager(directory, create=False)
+    try:
+        return int(restore_meta(manager, step)["step"])
+    finally:
+        manager.close()
 
 
 def _load_safetensors_model(path: pathlib.Path):

@@ -113,6 +113,10 @@ def test_safetensors_export_predicts_what_the_checkpoint_predicts(tmp_path, dtyp
         assert handle.metadata()["format"] == "jaxcal-model"
         kernel = handle.get_tensor("params/backbone/conv1/kernel")
     assert kernel.dtype == numpy_dtype[dtype]
+    # The training step travels with the model, and with a re-export of the file.
+    assert checkpoints.training_step(out) == 3 == checkpoints.training_step(tmp_path / "run")
+    again = checkpoints.export_safetensors(out, tmp_path / "again.safetensors", dtype=dtype)
+    assert checkpoints.training_step(again) == 3
 
 
 def _one_line_error(path, match):
