@@ -43,12 +43,14 @@ The >= 1.0x target is not met.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import platform
 import statistics
 import sys
 import time
+import unittest.mock
 
 SIZES = {"128x384": ((128, 384), 16), "320x960": ((320, 960), 4)}
 
@@ -90,27 +92,38 @@ NAMES = ("cx", "cy", "f", "lam")
 # ---- jaxcal ------------------------------------------------------------------------------------
 
 
-# jaxcal variants: (compute dtype, XLA compiler options of the jitted programs).
+# jaxcal variants: (compute dtype, XLA compiler options of the jitted programs, whether the
+# convolutions' inputs pass jaxcal's fusion barrier when differentiated).
 JAX_VARIANTS = {
-    # jaxcal's own options (jaxcal.compilation): YNNPACK keeps the reductions, the convolutions
-    # go to Eigen.
-    "jaxcal": ("float32", compilation.compiler_options()),
-    "jaxcal-bf16": ("bfloat16", compilation.compiler_options()),
+    # jaxcal as it trains: YNNPACK keeps the reductions, the convolutions go to Eigen
+    # (jaxcal.compilation), the fusion barrier on.
+    "jaxcal": ("float32", compilation.compiler_options(), True),
+    "jaxcal-bf16": ("bfloat16", compilation.compiler_options(), True),
+    # jaxcal's compiler options without the fusion barrier.
+    "jaxcal-no-barrier": ("float32", compilation.compiler_options(), False),
     # XLA's defaults: YNNPACK takes the convolutions too (its weight gradient is the slow case).
-    "jaxcal-xla-default": ("float32", None),
+    "jaxcal-xla-default": ("float32", None, False),
     # YNNPACK off: Eigen convolutions, XLA's own reductions (slow over the batch axes).
-    "jaxcal-ynn-off": ("float32", {"xla_cpu_experimental_ynn_fusion_type": ""}),
+    "jaxcal-ynn-off": ("float32", {"xla_cpu_experimental_ynn_fusion_type": ""}, False),
     # as jaxcal, the convolutions through oneDNN.
     "jaxcal-onednn": (
         "float32",
         {**(compilation.compiler_options() or {}), "xla_cpu_use_onednn": True},
+        True,
     ),
 }
 
 
-def jax_programs(hw, batch, compute_dtype, compiler_options=None):
+def fusion_barrier(enabled: bool):
+    """While tracing: jaxcal's fusion barrier as it is, or replaced by the identity."""
+    if enabled:
+        return contextlib.nullcontext()
+    return unittest.mock.patch.object(compilation, "weight_gradient_input", lambda x: x)
+
+
+def jax_programs(hw, batch, compute_dtype, compiler_options=None, barrier=True):
     """``(train_step(state, images, labels) -> state, infer(state, images) -> outputs,
-    initial state)``, jitted with ``compiler_options``."""
+    initial state)``, jitted with ``compiler_options``, with or without the fusion barrier."""
     model = models.create_model("deepsup", compute_dtype=compute_dtype, rngs=nnx.Rngs(0))
     graphdef, model_state = checkpoints.split_model(model)
     tx = optax.adam(1e-3)
@@ -121,7 +134,8 @@ def jax_programs(hw, batch, compute_dtype, compiler_options=None):
 
         def loss_fn(params):
             net = nnx.merge(graphdef, params, batch_stats)
-            out = net(images, train=True)
+            with fusion_barrier(barrier):
+                out = net(images, train=True)
             loss = sum(jnp.mean(jnp.abs(out[k] - labels[k])) / widths[k] for k in NAMES)
             return loss, nnx.to_pure_dict(nnx.state(net, nnx.BatchStat))
 
@@ -297,8 +311,8 @@ def measure(contenders: dict, batch: int, rounds: int, steps: int) -> dict:
 
 
 def jax_contenders(name, hw, batch, images, labels):
-    compute_dtype, options = JAX_VARIANTS[name]
-    train_step, infer, state = jax_programs(hw, batch, compute_dtype, options)
+    compute_dtype, options, barrier = JAX_VARIANTS[name]
+    train_step, infer, state = jax_programs(hw, batch, compute_dtype, options, barrier)
     holder = [state]
 
     def train():

@@ -11,6 +11,13 @@ axes runs 40x slower than YNNPACK's. Measured with ``benchmarks/bench_train.py``
 
 Other backends get no options. An XLA that does not know the option (it is experimental) gets
 none either, so that jaxcal still runs, only slower.
+
+Eigen's weight-gradient convolution wants its input channels-major, so XLA puts a transpose in
+front of each one, and fuses into it the BatchNorm and ReLU that made the input, recomputed:
+such a fused transpose runs 5x slower than a plain one (8.5 against 1.6 ms for a 16x32x96x64
+tensor). :func:`weight_gradient_input` keeps them apart on CPU by passing each convolution's
+input through a one-trip loop when (and only when) it is differentiated; the train step at
+128x384 runs about 20 % faster (``benchmarks/bench_train.py``).
 """
 
 from __future__ import annotations
@@ -18,7 +25,9 @@ from __future__ import annotations
 import functools
 
 import jax
+import jax.numpy as jnp
 import numpy as np
+from jax import lax
 
 CPU_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_REDUCE"}
 
@@ -40,3 +49,35 @@ def compiler_options() -> dict | None:
 def jit(fun, **kwargs):
     """``jax.jit`` with jaxcal's :func:`compiler_options`."""
     return jax.jit(fun, compiler_options=compiler_options(), **kwargs)
+
+
+def _through_one_trip_loop(x: jax.Array) -> jax.Array:
+    """``x`` unchanged, out of a while loop whose trip count (1) XLA cannot see, so that no
+    producer of ``x`` is fused into, or recomputed by, its consumers."""
+    first = x.reshape(-1)[0]
+    trips = (first == first).astype(jnp.int32)  # 1; 0 for a NaN, which passes through as well
+
+    def body(carry):
+        i, value = carry
+        # A body that returned ``value`` as it is would let XLA delete the loop.
+        return i + 1, value + jnp.zeros((), value.dtype) * i.astype(value.dtype)
+
+    return lax.while_loop(lambda carry: carry[0] < trips, body, (jnp.int32(0), x))[1]
+
+
+@jax.custom_vjp
+def _materialized_when_differentiated(x: jax.Array) -> jax.Array:
+    return x  # not differentiated (inference): nothing to keep apart
+
+
+_materialized_when_differentiated.defvjp(
+    lambda x: (_through_one_trip_loop(x), None), lambda _, cotangent: (cotangent,)
+)
+
+
+def weight_gradient_input(x: jax.Array) -> jax.Array:
+    """A convolution's input ``x``, unchanged; on CPU and under differentiation materialized
+    apart from whatever made it (see the module docstring)."""
+    if jax.default_backend() != "cpu":
+        return x
+    return _materialized_when_differentiated(x)

@@ -65,6 +65,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from jaxcal import compilation
+
 PARAMETER_NAMES = ("cx", "cy", "f", "lam")
 # The paper's training ranges (DESIGN.md); the offsets the heads predict are relative to these.
 PAPER_RANGES = {"f": (0.6, 1.8), "cx": (0.45, 0.55), "cy": (0.45, 0.55), "lam": (-1.0, 0.0)}
@@ -120,10 +122,19 @@ _glorot = variance_scaling(1.0, "fan_avg", "uniform")
 _he_fan_out = variance_scaling(2.0, "fan_out", "normal")
 
 
+class Conv(nnx.Conv):
+    """``nnx.Conv`` whose input goes through :func:`jaxcal.compilation.weight_gradient_input`
+    (on CPU, XLA would otherwise recompute the input's BatchNorm and ReLU inside a slow
+    transpose for the weight gradient)."""
+
+    def __call__(self, inputs: jax.Array) -> jax.Array:
+        return super().__call__(compilation.weight_gradient_input(inputs))
+
+
 def _conv(in_features, out_features, kernel, *, strides=1, init=_he_fan_out, dtype, rngs):
     """A bias-free convolution with PyTorch's symmetric padding ``kernel // 2``."""
     pad = kernel // 2
-    return nnx.Conv(
+    return Conv(
         in_features,
         out_features,
         (kernel, kernel),

@@ -49,3 +49,28 @@ def test_cpu_convolutions_leave_ynnpack():
     default = jax.jit(conv_gradients).lower(*args).compile().as_text()
     assert "convolution" in ours and "__ynn_fusion" not in ours
     assert "__ynn_fusion" in default
+
+
+def test_fusion_barrier_only_under_differentiation_and_changes_nothing():
+    """The convolutions' inputs pass a one-trip loop when differentiated (the gradients are
+    those without it, NaNs included) and nothing at all in inference."""
+    rng = np.random.default_rng(1)
+    x = jnp.asarray(rng.standard_normal((4, 12, 20, 8)), jnp.float32)
+    w = jnp.asarray(rng.standard_normal((3, 3, 8, 16)) * 0.2, jnp.float32)
+
+    def loss(x, w, barrier):
+        inputs = compilation.weight_gradient_input(x) if barrier else x
+        return conv_bn_loss(inputs, w)
+
+    with_barrier = jax.jit(jax.grad(lambda x, w: loss(x, w, True), argnums=(0, 1)))
+    plain = jax.jit(jax.grad(lambda x, w: loss(x, w, False), argnums=(0, 1)))
+    for a, b in zip(with_barrier(x, w), plain(x, w), strict=True):
+        np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-5 * float(jnp.abs(b).max()))
+    assert "while" in with_barrier.lower(x, w).compile().as_text()
+    forward = jax.jit(lambda x, w: loss(x, w, True)).lower(x, w).compile().as_text()
+    assert "while" not in forward
+    nan = x.at[0, 0, 0, 0].set(jnp.nan)  # the loop's trip count reads that element
+    gradient = jax.grad(lambda x: jnp.sum(compilation.weight_gradient_input(x) * 2))(nan)
+    np.testing.assert_array_equal(gradient, 2 * np.ones(x.shape))
+    value, _ = jax.vjp(compilation.weight_gradient_input, nan)
+    np.testing.assert_array_equal(value, nan)
