@@ -14,29 +14,37 @@ Rounds alternate between the two so that load from other processes on a shared m
 both alike; the figure is the median over rounds, and the spread (min-max over rounds) is
 printed next to it.
 
-Variants (``--variants``): ``jaxcal`` (float32, jaxcal's compiler options,
-:mod:`jaxcal.compilation`: YNNPACK keeps the reductions, the convolutions run on Eigen),
-``jaxcal-xla-default`` (XLA's defaults: YNNPACK takes the convolutions too), ``jaxcal-ynn-off``,
-``jaxcal-onednn``, ``jaxcal-bf16`` (bf16 compute, float32 parameters); ``--torch-bf16`` adds
-PyTorch under bf16 autocast. ``--xla-flags`` sets ``XLA_FLAGS`` before jax loads, for other
-levers. The last output line is one JSON object with every figure.
+Variants (``--variants``): ``jaxcal`` (float32 as jaxcal trains: its compiler options,
+:mod:`jaxcal.compilation` -- YNNPACK keeps the reductions, the convolutions run on Eigen -- and
+the convolutions' fusion barrier), ``jaxcal-no-barrier``, ``jaxcal-xla-default`` (XLA's
+defaults: YNNPACK takes the convolutions too), ``jaxcal-ynn-off``, ``jaxcal-onednn``,
+``jaxcal-bf16`` (bf16 compute, float32 parameters); ``--torch-bf16`` adds PyTorch under bf16
+autocast. ``--xla-flags`` sets ``XLA_FLAGS`` before jax loads, for other levers. The last
+output line is one JSON object with every figure.
 
-Measured on the 2-core x86 machine with nothing else running (jax 0.10.2, torch 2.13.0;
-``--sizes 128x384 320x960 --rounds 3 --steps 2 --variants jaxcal jaxcal-xla-default jaxcal-bf16
---with-synthesis``, width 64), img/s jaxcal / PyTorch and the ratio:
+Measured on the 2-core x86 machine with nothing else running (jax 0.10.2, torch 2.13.0, width
+64); the machine's speed drifts between runs (PyTorch's train figure moved from 9.6 to 6.2 to
+7.3 img/s within the hour), so compare within a run. img/s jaxcal / PyTorch and the ratio:
 
-- 128x384, batch 16: train 6.86 / 9.64 (0.71x; XLA's defaults 0.45x, bf16 0.63x, with the
-  on-device synthesis 0.70x); inference 26.7 / 33.0 (0.81x; XLA's defaults 0.59x).
-- 320x960, batch 4: train 0.76 / 1.09 (0.70x; XLA's defaults 0.46x, with synthesis 0.75x);
-  inference 4.50 / 5.06 (0.89x; XLA's defaults 0.73x).
+- ``--sizes 128x384 --rounds 3 --steps 2 --variants jaxcal jaxcal-no-barrier
+  jaxcal-xla-default``, batch 16: train 5.61 / 7.32 (**0.77x**; without the barrier 0.73x,
+  XLA's defaults 0.48x); inference 25.9 / 30.6 (**0.85x**; XLA's defaults 0.66x). A run of
+  ``jaxcal`` against ``jaxcal-no-barrier`` alone: train 0.97x against 0.84x (+16 %).
+- Before the barrier, ``--sizes 128x384 320x960 --variants jaxcal jaxcal-xla-default
+  jaxcal-bf16 --with-synthesis``: 128x384 train 6.86 / 9.64 (0.71x; XLA's defaults 0.45x, bf16
+  0.63x, with the on-device synthesis 0.70x), inference 26.7 / 33.0 (0.81x; defaults 0.59x);
+  320x960 batch 4 train 0.76 / 1.09 (0.70x; defaults 0.46x; with synthesis 0.75x), inference
+  4.50 / 5.06 (0.89x; defaults 0.73x).
 
-Where the rest goes (a profile of the train step at 128x384, ``jax.profiler`` thunk times): of
-2.4 s per step, about 0.74 s are the transposes XLA inserts in front of each Eigen
-weight-gradient convolution (the activation to channels-major, the batch minor), fused with the
-recomputed BatchNorm and ReLU: such a fused transpose runs 5x slower than a plain one (8.5 vs
-1.6 ms for a 16x32x96x64 tensor). Neither an optimization barrier nor XLA's flags kept the
-fusion apart; YNNPACK's element-wise fusions do, but cost more elsewhere (0.63x). Writing the
-weight gradient as GEMMs (nine shifted taps, or one im2col) was 3-4x slower than Eigen's.
+Where the time went (a profile of the train step at 128x384, ``jax.profiler`` thunk times,
+before the barrier): of 2.4 s per step, about 0.74 s were the transposes XLA inserts in front of
+each Eigen weight-gradient convolution (the activation to channels-major, the batch minor),
+fused with the recomputed BatchNorm and ReLU: such a fused transpose runs 5x slower than a plain
+one (8.5 vs 1.6 ms for a 16x32x96x64 tensor). An optimization barrier is removed by the CPU
+pipeline and no XLA flag keeps the fusion apart; YNNPACK's element-wise fusions do, but cost
+more elsewhere (0.63x); the one-trip loop of :func:`jaxcal.compilation.weight_gradient_input`
+does. Writing the weight gradient as GEMMs (nine shifted taps, or one im2col) was 3-4x slower
+than Eigen's convolution.
 The >= 1.0x target is not met.
 """
 
