@@ -7,7 +7,7 @@ Handing YNNPACK the reductions only (``xla_cpu_experimental_ynn_fusion_type``) s
 convolutions back to Eigen and keeps the fast BatchNorm statistics; turning YNNPACK off
 altogether is slower than the default, because XLA's own reduction of the batch and spatial
 axes runs 40x slower than YNNPACK's. Measured with ``benchmarks/bench_train.py`` (variants
-``jaxcal-xla-default`` and ``jaxcal-ynn-off``): see its docstring.
+``jaxcal-xla-default``, ``jaxcal-ynn-off``, ``jaxcal-no-barrier``): see its docstring.
 
 Other backends get no options. An XLA that does not know the option (it is experimental) gets
 none either, so that jaxcal still runs, only slower.
@@ -16,8 +16,8 @@ Eigen's weight-gradient convolution wants its input channels-major, so XLA puts 
 front of each one, and fuses into it the BatchNorm and ReLU that made the input, recomputed:
 such a fused transpose runs 5x slower than a plain one (8.5 against 1.6 ms for a 16x32x96x64
 tensor). :func:`weight_gradient_input` keeps them apart on CPU by passing each convolution's
-input through a one-trip loop when (and only when) it is differentiated; the train step at
-128x384 runs about 20 % faster (``benchmarks/bench_train.py``).
+input through a one-trip loop when (and only when) it is differentiated; the ResNet-34 train
+step at 128x384 ran 5 % and 16 % faster in two runs (``benchmarks/bench_train.py``).
 """
 
 from __future__ import annotations
