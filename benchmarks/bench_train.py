@@ -30,6 +30,9 @@ Measured on the 2-core x86 machine with nothing else running (jax 0.10.2, torch 
   jaxcal-xla-default``, batch 16: train 5.61 / 7.32 (**0.77x**; without the barrier 0.73x,
   XLA's defaults 0.48x); inference 25.9 / 30.6 (**0.85x**; XLA's defaults 0.66x). A run of
   ``jaxcal`` against ``jaxcal-no-barrier`` alone: train 0.97x against 0.84x (+16 %).
+- ``--sizes 320x960 --rounds 3 --steps 2 --variants jaxcal jaxcal-no-barrier
+  jaxcal-xla-default``, batch 4 (the paper's input): train 1.16 / 1.29 (**0.90x**; without the
+  barrier 0.76x, XLA's defaults 0.42x); inference 3.50 / 3.42 (**1.02x**; XLA's defaults 0.77x).
 - Before the barrier, ``--sizes 128x384 320x960 --variants jaxcal jaxcal-xla-default
   jaxcal-bf16 --with-synthesis``: 128x384 train 6.86 / 9.64 (0.71x; XLA's defaults 0.45x, bf16
   0.63x, with the on-device synthesis 0.70x), inference 26.7 / 33.0 (0.81x; defaults 0.59x);
@@ -45,7 +48,7 @@ pipeline and no XLA flag keeps the fusion apart; YNNPACK's element-wise fusions 
 more elsewhere (0.63x); the one-trip loop of :func:`jaxcal.compilation.weight_gradient_input`
 does. Writing the weight gradient as GEMMs (nine shifted taps, or one im2col) was 3-4x slower
 than Eigen's convolution.
-The >= 1.0x target is not met.
+The >= 1.0x target is met for inference at 320x960 only (1.02x); training is at 0.77-0.90x.
 """
 
 from __future__ import annotations

@@ -17,7 +17,8 @@ front of each one, and fuses into it the BatchNorm and ReLU that made the input,
 such a fused transpose runs 5x slower than a plain one (8.5 against 1.6 ms for a 16x32x96x64
 tensor). :func:`weight_gradient_input` keeps them apart on CPU by passing each convolution's
 input through a one-trip loop when (and only when) it is differentiated; the ResNet-34 train
-step at 128x384 ran 5 % and 16 % faster in two runs (``benchmarks/bench_train.py``).
+step ran 5 % and 16 % faster at 128x384 in two runs, 18 % at 320x960
+(``benchmarks/bench_train.py``).
 """
 
 from __future__ import annotations
