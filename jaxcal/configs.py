@@ -42,6 +42,9 @@ class TrainConfig:
     # Wider sources make more of the paper's (f, lam) box feasible (jaxcal.synth).
     source_focal: float | None = None
     ranges: tuple = PAPER_RANGES
+    # Warp at this multiple of image_hw and box-filter down (jaxcal.synth.synthesize): training
+    # images antialiased as the predictor's area resize makes every input (1: the paper's warp).
+    supersample: int = 1
     distortion_target: str = "lam"  # lam | lam_image: what the distortion head regresses (models)
     data: str = "streets"  # streets | kitti:DIR | folder:DIR
     source_records: int | None = None  # use only the first N training sources (None: all)
@@ -111,6 +114,8 @@ class TrainConfig:
             raise ValueError(f"source_focal must be in [0.05, 5], not {self.source_focal}")
         if self.source_focal is not None and self.data != "streets":
             raise ValueError(f"source_focal applies to rendered streets only, not {self.data!r}")
+        if not 1 <= self.supersample <= 8:
+            raise ValueError(f"supersample must be an integer in [1, 8], got {self.supersample}")
         if self.width < 1 or self.val_images < 1:
             raise ValueError("width and val_images must be positive")
         return self

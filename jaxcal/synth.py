@@ -236,8 +236,27 @@ def sample_cameras(key, n: int, K_src, src_hw, *, out_hw=(320, 960), ranges=Synt
     return Camera(f, cx, cy, lam)
 
 
+def box_downsample(images, factor: int):
+    """``(B, H, W, C)`` -> ``(B, H / factor, W / factor, C)``, each pixel the mean of its
+    ``factor x factor`` block: the area filter (``cv2.INTER_AREA``) for an integer factor.
+
+    A sum of strided slices: XLA's CPU reduction over a reshaped block axis is several times
+    slower."""
+    if factor == 1:
+        return images
+    blocks = [images[:, i::factor, j::factor] for i in range(factor) for j in range(factor)]
+    return sum(blocks) / factor**2
+
+
 def synthesize(
-    key, images, K_src, out_hw=(320, 960), *, ranges=SynthesisRanges(), variants: int = 1
+    key,
+    images,
+    K_src,
+    out_hw=(320, 960),
+    *,
+    ranges=SynthesisRanges(),
+    variants: int = 1,
+    supersample: int = 1,
 ):
     """Warp a batch of calibrated images to random feasible cameras (the training data).
 
@@ -248,6 +267,11 @@ def synthesize(
       out_hw: static output size ``(h, w)``.
       ranges: :class:`SynthesisRanges` (static).
       variants: static number of cameras per source (the paper draws 10).
+      supersample: static integer: warp at this multiple of ``out_hw`` and reduce with
+        :func:`box_downsample`. ``1`` samples each output pixel once (bilinear, the paper's
+        warp): where the camera is wider than the source's pixels allow, the output aliases,
+        and how much depends on ``f``: a cue to ``f`` that antialiased inputs (a photograph
+        area-resized to the network's size, :mod:`jaxcal.inference`) do not have.
 
     Returns:
       ``(images (B * variants, h, w, 3) float32 in [0, 1], cameras)``: output ``b * variants +
@@ -261,18 +285,24 @@ def synthesize(
         raise ValueError(f"synthesize: ranges must be SynthesisRanges, got {type(ranges).__name__}")
     if not isinstance(variants, int) or isinstance(variants, bool) or variants < 1:
         raise ValueError(f"synthesize: variants must be an integer >= 1, got {variants!r}")
+    if not isinstance(supersample, int) or isinstance(supersample, bool) or supersample < 1:
+        raise ValueError(f"synthesize: supersample must be an integer >= 1, got {supersample!r}")
+    warp_hw = (out_hw[0] * supersample, out_hw[1] * supersample)
     batch, src_h, src_w = images.shape[:3]
     if K_src.ndim == 3 and K_src.shape[0] != batch:
         raise ValueError(f"synthesize: K_src has {K_src.shape[0]} matrices for {batch} images")
     if _is_concrete(K_src):
-        check_source_covers(K_src, (src_h, src_w), out_hw, ranges)
+        check_source_covers(K_src, (src_h, src_w), warp_hw, ranges)
     source = jnp.arange(batch * variants, dtype=jnp.int32) // variants
     K_each = jnp.broadcast_to(K_src, (batch, 3, 3))[source]
     cameras = sample_cameras(
-        key, batch * variants, K_each, (src_h, src_w), out_hw=out_hw, ranges=ranges
+        key, batch * variants, K_each, (src_h, src_w), out_hw=warp_hw, ranges=ranges
     )
-    source_x, source_y, _ = distortion_map(K_each, cameras, out_hw)
+    source_x, source_y, _ = distortion_map(K_each, cameras, warp_hw)
     warped, _ = sample_image_stack(images, source[:, None, None], source_x, source_y)
+    if supersample > 1:
+        # The block mean moves pixel centres ((x + 0.5) / s - 0.5): the labels follow.
+        warped, cameras = box_downsample(warped, supersample), cameras.resize(warp_hw, out_hw)
     return warped, cameras
 
 

@@ -209,6 +209,7 @@ def synthesize_batch(key, batch: dict, config: TrainConfig, *, variants: int):
         config.image_hw,
         ranges=SynthesisRanges(**config.ranges_dict()),
         variants=variants,
+        supersample=config.supersample,
     )
     return images, {name: getattr(cameras, name) for name in PARAMETER_NAMES}
 
@@ -883,6 +884,9 @@ def parse_args(argv=None) -> argparse.Namespace:
         help="what the distortion head regresses (jaxcal.models)",
     )
     parser.add_argument("--source-focal", type=float, help="f_px / W of rendered sources")
+    parser.add_argument(
+        "--supersample", type=int, help="warp at this multiple of the input size, box-filter down"
+    )
     parser.add_argument("--seed", type=int)
     parser.add_argument("--source-records", type=int, help="train on the first N sources")
     parser.add_argument("--val-images", type=int)

@@ -307,10 +307,29 @@ def test_every_available_method_was_mapped_with_its_camera(quick_run):
     assert refined["method"]["refined_by_colmap"] and not deepsup["method"]["refined_by_colmap"]
     assert refined["method"]["colmap_camera"] == deepsup["method"]["colmap_camera"]
     assert run["camera_params"][0] != pytest.approx(refined["method"]["colmap_camera"]["params"][0])
+    # Refined, then mapped again with the camera the refinement converged to, held fixed.
+    for key, start in (("deepsup_remapped", deepsup), ("colmap_selfcal_remapped", selfcal)):
+        row = rows[key]
+        assert row["method"]["remapped_fixed"] and row["method"]["refined_by_colmap"]
+        assert row["method"]["colmap_camera"] == start["method"]["colmap_camera"]
+        (run,) = row["runs"]
+        first = run["first_pass"]
+        assert first is not None and first["camera_params"] is not None
+        assert first["camera_params"][0] != pytest.approx(
+            start["method"]["colmap_camera"]["params"][0]
+        )
+        np.testing.assert_allclose(run["camera_params"], first["camera_params"])
+        assert run["seconds"] > first["seconds"]
+    assert rows["deepsup"]["runs"][0]["first_pass"] is None
     assert rows["multitask"]["runs"] == [] and not rows["multitask"]["method"]["available"]
     assert results["verdict"]["multitask"] == {"available": False}
-    for key in ("deepsup", "deepsup_refined"):
-        assert set(results["verdict"][key]["ahead_of"]) == {"colmap_selfcal", "uncalibrated"}
+    for key in ("deepsup", "deepsup_refined", "deepsup_remapped"):
+        assert set(results["verdict"][key]["ahead_of"]) == set(methods.PEER_METHODS)
+
+
+def test_a_remapped_camera_must_be_refined_first():
+    with pytest.raises(ValueError, match="needs refine"):
+        colmap.CameraSpec("SIMPLE_DIVISION", (300.0, 310.0, 94.0, -0.4), remap=True)
 
 
 def test_command_line_rejects_a_distortion_outside_the_paper_range(tmp_path, capsys):

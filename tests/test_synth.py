@@ -28,7 +28,9 @@ from jaxcal.warp import distortion_map
 SRC_HW, OUT_HW = (75, 248), (32, 96)
 K_SMALL = np.array([[144.3, 0, 121.7], [0, 144.3, 34.4], [0, 0, 1]], np.float32)
 
-synthesize_jit = jax.jit(synthesize, static_argnames=("out_hw", "ranges", "variants"))
+synthesize_jit = jax.jit(
+    synthesize, static_argnames=("out_hw", "ranges", "variants", "supersample")
+)
 distortion_map_jit = jax.jit(distortion_map, static_argnums=2)
 _sample_jit = jax.jit(sample_cameras, static_argnums=(1, 3), static_argnames=("out_hw", "ranges"))
 
@@ -124,13 +126,17 @@ def test_synthesize_is_reproducible_from_the_key_and_keys_differ():
     assert np.abs(np.asarray(first[0]) - np.asarray(other[0])).mean() > 0.01
 
 
-def test_labels_agree_with_where_a_source_point_lands():
-    # A bright dot at a known source pixel must appear where the label camera projects it.
+@pytest.mark.parametrize("supersample", [1, 3])
+def test_labels_agree_with_where_a_source_point_lands(supersample):
+    # A bright dot at a known source pixel must appear where the label camera projects it
+    # (supersampled: after the block mean moved the pixel centres).
     point = np.array([131.0, 39.0])
     y, x = np.mgrid[0 : SRC_HW[0], 0 : SRC_HW[1]]
     dot = np.exp(-((x - point[0]) ** 2 + (y - point[1]) ** 2) / (2 * 1.5**2))
     images = np.repeat(dot[None, ..., None], 3, axis=-1).astype(np.float32)
-    out, cameras = synthesize_jit(jax.random.key(9), images, K_SMALL, OUT_HW, variants=6)
+    out, cameras = synthesize_jit(
+        jax.random.key(9), images, K_SMALL, OUT_HW, variants=6, supersample=supersample
+    )
     s_u = (point - K_SMALL[:2, 2]) / K_SMALL[0, 0]
     checked = 0
     for i in range(6):
@@ -147,6 +153,39 @@ def test_labels_agree_with_where_a_source_point_lands():
         centroid = np.array([(ox * weights).sum(), (oy * weights).sum()]) / weights.sum()
         np.testing.assert_allclose(centroid, expected, atol=0.5)
     assert checked >= 5
+
+
+def test_supersampled_synthesis_is_the_area_resize_of_the_larger_warp():
+    rng = np.random.default_rng(11)
+    images = rng.integers(0, 256, (2, *SRC_HW, 3), dtype=np.uint8)
+    key, factor = jax.random.key(3), 2
+    large_hw = (OUT_HW[0] * factor, OUT_HW[1] * factor)
+    large, large_cameras = synthesize_jit(key, images, K_SMALL, large_hw, variants=2)
+    small, cameras = synthesize_jit(key, images, K_SMALL, OUT_HW, variants=2, supersample=factor)
+    assert small.shape == (4, *OUT_HW, 3)
+    for warped, reduced in zip(np.asarray(large), np.asarray(small), strict=True):
+        area = cv2.resize(warped, OUT_HW[::-1], interpolation=cv2.INTER_AREA)
+        np.testing.assert_allclose(reduced, area, atol=1e-5)
+    resized = large_cameras.resize(large_hw, OUT_HW)
+    for name in ("f", "cx", "cy", "lam"):
+        np.testing.assert_allclose(getattr(cameras, name), getattr(resized, name), rtol=1e-6)
+    # The same normalized focal lengths, principal points a fraction of a pixel apart.
+    np.testing.assert_allclose(cameras.f, large_cameras.f, rtol=1e-6)
+    np.testing.assert_allclose(cameras.cx, large_cameras.cx, atol=1.0 / OUT_HW[1])
+
+
+def test_supersampling_removes_the_aliasing_of_a_wide_camera():
+    # Fine stripes (period 2.5 source pixels) seen by a camera that shrinks them below the
+    # output's Nyquist limit: point sampling turns them into false low-frequency bands, the
+    # area filter averages them to their mean.
+    x = np.arange(SRC_HW[1])
+    stripes = (0.5 + 0.5 * np.sin(2 * np.pi * x / 2.5)).astype(np.float32)
+    images = np.broadcast_to(stripes[None, None, :, None], (1, *SRC_HW, 3)).copy()
+    wide = SynthesisRanges(f=(0.8, 0.8), lam=(0.0, 0.0))
+    point, _ = synthesize_jit(jax.random.key(0), images, K_SMALL, OUT_HW, ranges=wide)
+    area, _ = synthesize_jit(jax.random.key(0), images, K_SMALL, OUT_HW, ranges=wide, supersample=4)
+    assert np.asarray(point).std() > 0.2
+    assert np.asarray(area).std() < 0.5 * np.asarray(point).std()
 
 
 def test_required_source_extent_makes_the_whole_box_reachable():
@@ -201,6 +240,16 @@ def test_required_source_extent_makes_the_whole_box_reachable():
                 OUT_HW,
             ),
             "too narrow",
+        ),
+        (
+            lambda: synthesize(
+                jax.random.key(0),
+                np.zeros((1, 8, 8, 3), np.uint8),
+                np.eye(3),
+                (4, 4),
+                supersample=0,
+            ),
+            "supersample must be an integer >= 1, got 0",
         ),
         (lambda: SynthesisRanges(f=(1.0, 0.5)), "low <= high"),
         (lambda: SynthesisRanges(cx=(0.0, 0.5)), "inside"),

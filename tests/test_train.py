@@ -385,6 +385,27 @@ def test_source_focal_sets_the_rendered_intrinsics_of_every_split(tmp_path, monk
         dataclasses.replace(CONFIG, source_focal=0.4, data="folder:x").validate()
 
 
+def test_supersampled_training_images_are_the_box_filtered_warp():
+    rng = np.random.default_rng(2)
+    batch = {
+        "image": rng.integers(0, 256, (2, 94, 310, 3), dtype=np.uint8),
+        "K": np.tile(
+            np.array([[180.0, 0, 154.5], [0, 180.0, 46.5], [0, 0, 1]], np.float32), (2, 1, 1)
+        ),
+    }
+    config = dataclasses.replace(CONFIG, supersample=2)
+    key = jax.random.key(5)
+    images, labels = train.synthesize_batch(key, batch, config, variants=2)
+    large_config = dataclasses.replace(CONFIG, image_hw=tuple(2 * v for v in CONFIG.image_hw))
+    large, large_labels = train.synthesize_batch(key, batch, large_config, variants=2)
+    assert images.shape == (4, *CONFIG.image_hw, 3)
+    reduced = np.asarray(large).reshape(4, CONFIG.image_hw[0], 2, CONFIG.image_hw[1], 2, 3)
+    np.testing.assert_allclose(np.asarray(images), reduced.mean((2, 4)), atol=1e-5)
+    np.testing.assert_allclose(labels["f"], large_labels["f"], rtol=1e-6)
+    with pytest.raises(ValueError, match="supersample must be an integer in"):
+        dataclasses.replace(CONFIG, supersample=0).validate()
+
+
 def test_workdir_may_be_a_symlink_to_a_folder_not_made_yet(tmp_path):
     link = tmp_path / "runs" / "link"
     link.parent.mkdir()

@@ -51,12 +51,15 @@ class ColmapOptions:
 
 @dataclasses.dataclass(frozen=True)
 class CameraSpec:
-    """A COLMAP camera for every frame: ``model``, ``params`` in COLMAP's pixels, and whether the
-    mapper refines the focal length and ``k`` (COLMAP's self-calibration)."""
+    """A COLMAP camera for every frame: ``model``, ``params`` in COLMAP's pixels, whether the
+    mapper refines the focal length and ``k`` (COLMAP's self-calibration), and whether the
+    sequence is then mapped again from scratch with the camera that refinement converged to,
+    fixed (``remap``; see :func:`remap_with_refined_camera`)."""
 
     model: str
     params: tuple[float, ...]
     refine: bool = False
+    remap: bool = False
 
     def __post_init__(self):
         if self.model not in CAMERA_MODELS:
@@ -64,6 +67,8 @@ class CameraSpec:
         expected = 4 if self.model == "SIMPLE_DIVISION" else 3
         if len(self.params) != expected or not all(np.isfinite(self.params)):
             raise ValueError(f"{self.model} needs {expected} finite parameters, got {self.params}")
+        if self.remap and not self.refine:
+            raise ValueError("remap maps again with the refined camera: it needs refine")
 
 
 def load_pycolmap():
@@ -277,9 +282,43 @@ def map_sequence(
     return result
 
 
+def remap_with_refined_camera(job: dict, first: dict) -> dict:
+    """The second pass of a ``remap`` row: verification and incremental mapping from scratch
+    with the camera the refining pass (``first``) converged to, fixed — as a fixed row would be
+    mapped. Self-calibration bakes the early, wrong camera into the first frames' poses before
+    it converges; mapping again with its final camera keeps the calibration and not the drift.
+
+    Returns the second pass's result with ``first_pass`` (its camera, models and timings) and
+    ``seconds``/``cpu_seconds`` over both passes; the first pass alone where it found no camera."""
+    first_pass = {
+        "camera_params": first["camera_params"],
+        "models": first["models"],
+        "registered": len(first["frames"]),
+        "seconds": first["seconds"],
+    }
+    if first["camera_params"] is None:
+        return first | {"first_pass": first_pass}
+    spec = CameraSpec(job["spec"].model, tuple(first["camera_params"]))
+    db_path = Path(job["db_path"]).with_name(f"{job['method']}_{job['run']}_fixed.db")
+    out_dir = Path(job["out_dir"]).with_name(Path(job["out_dir"]).name + "_fixed")
+    verification = verify_for_method(
+        Path(job["shared_db"]), db_path, job["hw"], spec, job["options"]
+    )
+    second = map_sequence(
+        db_path, Path(job["image_dir"]), out_dir, spec, job["seed"], job["options"]
+    )
+    return second | {
+        "first_pass": first_pass,
+        "verification": verification,
+        "seconds": first["seconds"] + verification["seconds"] + second["seconds"],
+        "cpu_seconds": first["cpu_seconds"] + verification["cpu_seconds"] + second["cpu_seconds"],
+    }
+
+
 def mapping_job(job: dict) -> dict:
-    """:func:`map_sequence` on a dict of arguments (a worker process's entry point)."""
-    return {"method": job["method"], "run": job["run"]} | map_sequence(
+    """:func:`map_sequence` on a dict of arguments (a worker process's entry point), and the
+    second, fixed pass of a ``remap`` row."""
+    result = map_sequence(
         Path(job["db_path"]),
         Path(job["image_dir"]),
         Path(job["out_dir"]),
@@ -287,3 +326,6 @@ def mapping_job(job: dict) -> dict:
         job["seed"],
         job["options"],
     )
+    if job["spec"].remap:
+        result = remap_with_refined_camera(job, result)
+    return {"method": job["method"], "run": job["run"]} | result

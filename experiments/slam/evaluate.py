@@ -76,6 +76,7 @@ def evaluate_run(run: dict, reference_poses: np.ndarray, *, min_registered: floa
         "camera_params": run["camera_params"],
         "seconds": run["seconds"],
         "cpu_seconds": run["cpu_seconds"],
+        "first_pass": run.get("first_pass"),
     }
     if registered < max(MIN_FRAMES_FOR_ATE, math.ceil(min_registered * n_frames)):
         why = "no model" if not registered else f"{registered} of {n_frames} frames registered"

@@ -14,9 +14,11 @@ COLOURS = {
     "deepsup": "tab:blue",
     "multitask": "tab:cyan",
     "deepsup_refined": "tab:olive",
+    "deepsup_remapped": "tab:gray",
     "handcrafted": "tab:orange",
     "ground_truth": "tab:green",
     "colmap_selfcal": "tab:red",
+    "colmap_selfcal_remapped": "tab:pink",
     "uncalibrated": "tab:purple",
 }
 

@@ -5,6 +5,10 @@
 - ``deepsup_refined``: DeepSup's calibration as the starting point of COLMAP's self-calibration
   (the mapper refines ``f`` and ``k`` from it, as in ``colmap_selfcal``): what a good initial
   guess is worth to bundle adjustment. Not the paper's two-step approach, which fixes the camera.
+- ``deepsup_remapped``: ``deepsup_refined``, then the whole sequence mapped again from scratch
+  with the camera that refinement converged to, fixed
+  (:func:`experiments.slam.colmap.remap_with_refined_camera`): calibration by the network and
+  bundle adjustment, then the paper's fixed-camera mapping with that calibration.
 - ``handcrafted``: the plumb-line estimator with orthogonal vanishing points ('HandCrafted+OVP',
   the paper's baseline) on the same frames: the median distortion ``k_diag`` and the median focal
   length over the frames whose vanishing points gave one; the focal length falls back to the
@@ -14,6 +18,8 @@
 - ``colmap_selfcal``: COLMAP's self-calibration from its default guess: ``SIMPLE_DIVISION`` with
   ``f = 1.2 max(W, H)`` (COLMAP's ``default_focal_length_factor``), ``k = 0``, the principal point
   at the image centre; the mapper refines ``f`` and ``k``.
+- ``colmap_selfcal_remapped``: ``colmap_selfcal``, then mapped again with its converged camera
+  fixed, as ``deepsup_remapped`` (the same two passes without the network's starting point).
 - ``uncalibrated``: no calibration at all: ``SIMPLE_PINHOLE`` with the same default guess, fixed.
 """
 
@@ -34,19 +40,26 @@ METHODS = (
     "deepsup",
     "multitask",
     "deepsup_refined",
+    "deepsup_remapped",
     "handcrafted",
     "ground_truth",
     "colmap_selfcal",
+    "colmap_selfcal_remapped",
     "uncalibrated",
 )
-NETWORK_METHODS = ("deepsup", "multitask", "deepsup_refined")
+NETWORK_METHODS = ("deepsup", "multitask", "deepsup_refined", "deepsup_remapped")
+# The rows a network row must be ahead of (the issue's target; the remapped self-calibration is
+# the like-for-like peer of the remapped network row).
+PEER_METHODS = ("colmap_selfcal", "colmap_selfcal_remapped", "uncalibrated")
 LABELS = {
     "deepsup": "jaxcal DeepSup",
     "multitask": "jaxcal MultiTask",
     "deepsup_refined": "jaxcal DeepSup, refined by COLMAP",
+    "deepsup_remapped": "jaxcal DeepSup, refined by COLMAP, then fixed",
     "handcrafted": "HandCrafted+OVP",
     "ground_truth": "Ground truth",
     "colmap_selfcal": "COLMAP self-calibration",
+    "colmap_selfcal_remapped": "COLMAP self-calibration, then fixed",
     "uncalibrated": "No calibration",
 }
 
@@ -75,6 +88,7 @@ class Method:
             if self.spec is None
             else {"model": self.spec.model, "params": list(self.spec.params)},
             "refined_by_colmap": bool(self.spec and self.spec.refine),
+            "remapped_fixed": bool(self.spec and self.spec.remap),
             "note": self.note,
             "calibration_seconds": self.seconds,
         }
@@ -115,12 +129,15 @@ def network_method(network: Network, frames: np.ndarray, calib_frames: int) -> M
     )
 
 
-def refined_method(method: Method, key: str) -> Method:
-    """``method``'s camera as the starting point of COLMAP's refinement of ``f`` and ``k``."""
+def refined_method(method: Method, key: str, *, remap: bool = False) -> Method:
+    """``method``'s camera as the starting point of COLMAP's refinement of ``f`` and ``k``; with
+    ``remap``, the sequence is then mapped again with the refined camera fixed."""
     if method.spec is None:
         return dataclasses.replace(method, key=key)
-    spec = dataclasses.replace(method.spec, refine=True)
-    note = f"{method.note}; COLMAP refines f and k from it"
+    spec = dataclasses.replace(method.spec, refine=True, remap=remap)
+    note = method.note if method.spec.refine else f"{method.note}; COLMAP refines f and k from it"
+    if remap:
+        note += "; then mapped again from scratch with the refined camera fixed"
     return dataclasses.replace(method, key=key, spec=spec, note=note)
 
 
@@ -197,10 +214,14 @@ def build_methods(
     builders = {
         "deepsup": deepsup,
         "deepsup_refined": lambda: refined_method(deepsup(), "deepsup_refined"),
+        "deepsup_remapped": lambda: refined_method(deepsup(), "deepsup_remapped", remap=True),
         "multitask": lambda: network_method(networks["multitask"], sequence.frames, calib_frames),
         "handcrafted": lambda: handcrafted_method(sequence.frames, calib_frames),
         "ground_truth": lambda: ground_truth_method(sequence.camera, hw),
         "colmap_selfcal": lambda: colmap_selfcal_method(hw),
+        "colmap_selfcal_remapped": lambda: refined_method(
+            colmap_selfcal_method(hw), "colmap_selfcal_remapped", remap=True
+        ),
         "uncalibrated": lambda: uncalibrated_method(hw),
     }
     unknown = [m for m in methods if m not in builders]

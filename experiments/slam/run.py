@@ -162,6 +162,8 @@ def reconstruct(seq: sequence.Sequence, rows: list[methods.Method], config: Slam
                     "method": row.key,
                     "run": run,
                     "db_path": str(db_path),
+                    "shared_db": str(shared),
+                    "hw": tuple(seq.hw),
                     "image_dir": str(image_dir),
                     "out_dir": str(work / "sparse" / f"{row.key}_{run}"),
                     "spec": row.spec,
@@ -219,7 +221,7 @@ def verdict(table: dict) -> dict:
             continue
         ratio = None if truth in (None, math.inf) or mine == math.inf else mine / truth
         beats = {}
-        for other in ("colmap_selfcal", "uncalibrated"):
+        for other in methods.PEER_METHODS:
             theirs = ate(other)
             beats[other] = None if theirs is None else bool(mine < theirs)
         out[key] = {
