@@ -65,6 +65,7 @@ class TrainConfig:
     checkpoint_every_steps: int = 500
     keep_checkpoints: int = 3
     loader_workers: int = 0
+    cache_sources: bool = False  # keep decoded training sources in memory (data.loader)
     # Photometric domain randomization after the synthesis, training images only (jaxcal.augment;
     # the paper had none: its sources were real photographs already).
     augment: AugmentConfig = AugmentConfig.none()

@@ -73,6 +73,7 @@ from jaxcal import checkpoints, compilation, models
 from jaxcal.augment import AugmentConfig, augment
 from jaxcal.configs import PRESETS, TrainConfig, config_from_dict
 from jaxcal.data import loader
+from jaxcal.data.loader import InMemoryDataSource
 from jaxcal.synth import centred_intrinsics
 
 PARAMETER_NAMES = ("cx", "cy", "f", "lam")
@@ -752,6 +753,8 @@ def train_and_evaluate(
             write_config(workdir, config, command)
         mesh = make_mesh() if mesh is None else mesh
         train_source = make_data_source(config, "train") if train_source is None else train_source
+        if config.cache_sources:
+            train_source = InMemoryDataSource(train_source)
         val_source = make_data_source(config, "val") if val_source is None else val_source
         _check_sources(config, train_source, mesh)
         num_sources = num_train_sources(config, train_source)
@@ -884,6 +887,12 @@ def parse_args(argv=None) -> argparse.Namespace:
         help="what the distortion head regresses (jaxcal.models)",
     )
     parser.add_argument("--source-focal", type=float, help="f_px / W of rendered sources")
+    parser.add_argument(
+        "--cache-sources",
+        action="store_true",
+        default=None,
+        help="keep the decoded training sources in memory (large sources decode slowly)",
+    )
     parser.add_argument(
         "--supersample", type=int, help="warp at this multiple of the input size, box-filter down"
     )

@@ -11,6 +11,7 @@ from jaxcal.data.loader import (
     Batch,
     DataLoader,
     IndexSampler,
+    InMemoryDataSource,
     MapTransform,
     RandomMapTransform,
     ShardByJaxProcess,
@@ -93,6 +94,35 @@ def make_loader(source, *, workers=0, shuffle=True, epochs=2, batch=4, seed=7, d
         operations=[AddNoise(), Double(), Batch(batch, drop_remainder=drop)],
         worker_count=workers,
     )
+
+
+class CountingSource(TinySource):
+    """Counts how often each record is read."""
+
+    def __init__(self, n):
+        super().__init__(n)
+        self.reads = {}
+
+    def __getitem__(self, key):
+        self.reads[key] = self.reads.get(key, 0) + 1
+        return super().__getitem__(key)
+
+
+def test_in_memory_source_reads_each_record_once_and_batches_the_same():
+    counting = CountingSource(10)
+    cached = InMemoryDataSource(counting)
+    assert len(cached) == 10 and repr(cached) == repr(counting)  # the same pipeline identity
+    plain = run(make_loader(TinySource(10), epochs=3))
+    again = run(make_loader(cached, epochs=3))
+    assert len(again) == len(plain)
+    for a, b in zip(plain, again, strict=True):
+        np.testing.assert_array_equal(a["key"], b["key"])
+        np.testing.assert_array_equal(a["image"], b["image"])
+        np.testing.assert_array_equal(a["noise"], b["noise"])
+    assert counting.reads == {k: 1 for k in range(10)}  # 30 records served, 10 decoded
+    record = cached[3]
+    record["image"] = None  # a transform replacing a field leaves the cache intact
+    assert cached[3]["image"] is not None
 
 
 # ---- sampler and sharding ---------------------------------------------------------------

@@ -74,6 +74,31 @@ class RandomAccessDataSource(Protocol):
     def __repr__(self) -> str: ...
 
 
+class InMemoryDataSource:
+    """``source``, each record read from it once and kept: a pool of large PNG views costs tens
+    of milliseconds a record to decode, more than the training step it feeds. Memory grows to
+    the whole source, so it is opt-in (``TrainConfig.cache_sources``). Records come back as
+    shallow copies (a transform may replace a field, not mutate the cached arrays); the
+    ``repr`` is the source's: a pipeline over the cached source is the same pipeline."""
+
+    def __init__(self, source: RandomAccessDataSource):
+        self._source = source
+        self._records: dict[int, Any] = {}
+
+    def __len__(self) -> int:
+        return len(self._source)
+
+    def __getitem__(self, record_key: int) -> Any:
+        key = int(record_key)
+        if key not in self._records:
+            self._records[key] = self._source[key]
+        record = self._records[key]
+        return dict(record) if isinstance(record, dict) else record
+
+    def __repr__(self) -> str:
+        return repr(self._source)
+
+
 # ---- sharding -------------------------------------------------------------------------------
 
 
