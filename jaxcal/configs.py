@@ -41,6 +41,10 @@ class TrainConfig:
     # Focal length f_px / W of the rendered streets sources, every split (None: KITTI's 0.58).
     # Wider sources make more of the paper's (f, lam) box feasible (jaxcal.synth).
     source_focal: float | None = None
+    # Render the streets sources at this multiple of source_hw and area-average them down, every
+    # split (jaxcal.data.streets): more rays a pixel than the renderer's two, as a lens and a
+    # sensor integrate.
+    source_render_scale: int = 1
     ranges: tuple = PAPER_RANGES
     # Warp at this multiple of image_hw and box-filter down (jaxcal.synth.synthesize): training
     # images antialiased as the predictor's area resize makes every input (1: the paper's warp).
@@ -115,6 +119,14 @@ class TrainConfig:
             raise ValueError(f"source_focal must be in [0.05, 5], not {self.source_focal}")
         if self.source_focal is not None and self.data != "streets":
             raise ValueError(f"source_focal applies to rendered streets only, not {self.data!r}")
+        if not 1 <= self.source_render_scale <= 4:
+            raise ValueError(
+                f"source_render_scale must be an integer in [1, 4], got {self.source_render_scale}"
+            )
+        if self.source_render_scale != 1 and self.data != "streets":
+            raise ValueError(
+                f"source_render_scale applies to rendered streets only, not {self.data!r}"
+            )
         if not 1 <= self.supersample <= 8:
             raise ValueError(f"supersample must be an integer in [1, 8], got {self.supersample}")
         if self.width < 1 or self.val_images < 1:

@@ -354,6 +354,8 @@ def make_data_source(config: TrainConfig, split: str):
     options = dict(config.source_options) if split == "train" else {}
     if config.source_focal is not None:
         options["K"] = centred_intrinsics(config.source_hw, config.source_focal)
+    if config.source_render_scale != 1:
+        options["render_scale"] = config.source_render_scale
     return data.make_source(spec, split=split, size=config.source_hw, **options)
 
 
@@ -887,6 +889,9 @@ def parse_args(argv=None) -> argparse.Namespace:
         help="what the distortion head regresses (jaxcal.models)",
     )
     parser.add_argument("--source-focal", type=float, help="f_px / W of rendered sources")
+    parser.add_argument(
+        "--source-render-scale", type=int, help="render sources this much larger, area-average down"
+    )
     parser.add_argument(
         "--cache-sources",
         action="store_true",

@@ -2,13 +2,14 @@
 
 import json
 
+import cv2
 import numpy as np
 import pytest
 
 import jaxcal.scenes
 from jaxcal.data import make_source
 from jaxcal.data.folder import FolderSource
-from jaxcal.data.images import write_png
+from jaxcal.data.images import resize_K, write_png
 from jaxcal.data.kitti import KittiSource
 from jaxcal.data.streets import SPLIT_SEEDS, StreetsSource, split_seeds
 
@@ -83,6 +84,23 @@ def test_pool_is_rendered_once_and_reused(renderer, tmp_path):
     assert renderer.calls == []
     other = StreetsSource("test", size=(12, 48), n_scenes=2, views_per_scene=2, cache_dir=tmp_path)
     assert other.pool_dir() != pool  # another size is another pool
+
+
+def test_render_scale_renders_larger_and_area_averages_down(renderer, tmp_path):
+    plain = StreetsSource("test", size=(12, 36), n_scenes=1, views_per_scene=1, cache_dir=tmp_path)
+    scaled = StreetsSource(
+        "test", size=(12, 36), n_scenes=1, views_per_scene=1, cache_dir=tmp_path, render_scale=2
+    )
+    large = renderer(0, 1, size=(24, 72))
+    element = scaled[0]
+    assert element["image"].shape == (12, 36, 3)
+    area = cv2.resize(large["images"][0], (36, 12), interpolation=cv2.INTER_AREA)
+    np.testing.assert_array_equal(element["image"], area)
+    np.testing.assert_allclose(element["K"], resize_K(large["K"], (24, 72), (12, 36)), rtol=1e-6)
+    assert scaled.pool_dir() != plain.pool_dir()
+    assert "render_scale" not in plain.pool_config()  # the pools rendered before keep their key
+    with pytest.raises(ValueError, match="render_scale must be an integer >= 1, got 0"):
+        StreetsSource("test", size=(12, 36), render_scale=0)
 
 
 def test_unreadable_cached_view_is_rendered_again(renderer, tmp_path):

@@ -4,7 +4,8 @@ Record ``k`` of a split with ``n_scenes`` scenes is view ``k // n_scenes`` of sc
 ``first_seed + k % n_scenes``: consecutive records walk through the scenes first, so any prefix
 of the records (a small training run) still spans many scenes. A view is
 ``jaxcal.scenes.render_views(seed, 1, size=size, K=K, view_seed=view, **render_options)``: a
-random viewpoint along the street with its own lighting, deterministic in all of those.
+random viewpoint along the street with its own lighting, deterministic in all of those. With
+``render_scale = s`` the view is rendered at ``s`` times the size and area-averaged down.
 
 Scene seeds of the splits are disjoint (:data:`SPLIT_SEEDS`, half-open ranges): test 0-99,
 validation 100-999, train 1000 and up. A split asking for more scenes than its range holds is
@@ -32,6 +33,7 @@ from jaxcal.data.images import (
     check_size,
     fit_to_size,
     read_image,
+    resize_K,
     write_bytes_atomic,
     write_png,
 )
@@ -69,6 +71,7 @@ class StreetsSource:
         K=None,
         cache_dir: str | os.PathLike | None = None,
         render_options: dict | None = None,
+        render_scale: int = 1,
     ):
         self.split = split
         self.n_scenes = int(n_scenes if n_scenes is not None else DEFAULT_SCENES.get(split, 1))
@@ -83,6 +86,9 @@ class StreetsSource:
         if self.K is not None and np.shape(self.K) != (3, 3):
             raise ValueError(f"K must be 3x3, got shape {np.shape(self.K)}")
         self.render_options = dict(render_options or {})
+        if not isinstance(render_scale, int) or isinstance(render_scale, bool) or render_scale < 1:
+            raise ValueError(f"render_scale must be an integer >= 1, got {render_scale!r}")
+        self.render_scale = render_scale
         self.cache_dir = None if cache_dir is None else Path(cache_dir)
 
     def __len__(self) -> int:
@@ -102,12 +108,15 @@ class StreetsSource:
         from jaxcal import __version__, scenes
 
         version = getattr(scenes, "RENDERER_VERSION", __version__)
-        return {
+        config = {
             "size": list(self.size),
             "K": self.K,
             "render_options": self.render_options,
             "renderer": str(version),
         }
+        if self.render_scale != 1:  # absent at 1: the pools rendered before it keep their keys
+            config["render_scale"] = self.render_scale
+        return config
 
     def pool_dir(self) -> Path | None:
         """``cache_dir/<pool key>/<split>`` (``None`` without a cache)."""
@@ -124,13 +133,14 @@ class StreetsSource:
         """Render view ``view`` of scene ``seed`` (no cache)."""
         from jaxcal import scenes
 
-        K = None if self.K is None else np.asarray(self.K, np.float32)
-        out = scenes.render_views(
-            seed, 1, size=self.size, K=K, view_seed=view, **self.render_options
-        )
+        # render_scale: render larger and area-average down (fit_to_size), many rays a pixel
+        # as a lens and sensor integrate, instead of the renderer's few.
+        size = tuple(self.render_scale * v for v in self.size)
+        K = None if self.K is None else resize_K(self.K, self.size, size).astype(np.float32)
+        out = scenes.render_views(seed, 1, size=size, K=K, view_seed=view, **self.render_options)
         image = np.asarray(out["images"][0], np.uint8)
         K = np.asarray(out["K"], np.float64)
-        if image.shape[:2] != self.size:  # a renderer that rounds the size: follow with K
+        if image.shape[:2] != self.size:  # rendered larger, or a renderer that rounds the size
             image, K = fit_to_size(image, K, self.size)
         return {
             "image": image,
@@ -202,7 +212,8 @@ class StreetsSource:
         return (
             f"StreetsSource(split={self.split!r}, size={self.size}, n_scenes={self.n_scenes}, "
             f"views_per_scene={self.views_per_scene}, K={self.K}, "
-            f"render_options={self.render_options})"
+            f"render_options={self.render_options}"
+            + (f", render_scale={self.render_scale})" if self.render_scale != 1 else ")")
         )
 
 
