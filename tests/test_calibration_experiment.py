@@ -256,3 +256,35 @@ def test_command_line_errors_are_one_line(tmp_path, capsys):
     code = calibration.main(["--source-focal", "0", "--out", str(tmp_path)])
     assert code == 1
     assert capsys.readouterr().err.strip() == "error: source_focal must be positive, got 0.0"
+
+
+def test_sharpness_errors_measure_a_known_bias():
+    import jax
+
+    from experiments.calibration import sharpness
+    from jaxcal.synth import centred_intrinsics, synthesize
+
+    class Constant:
+        """A 'network' that answers f = 1.2 for every image."""
+
+        def __call__(self, images):
+            return Camera(np.full(len(images), 1.2), 0.5, 0.5, 0.0)
+
+    rng = np.random.default_rng(0)
+    images = rng.integers(0, 256, (6, 80, 208, 3), dtype=np.uint8)
+    K = np.tile(centred_intrinsics((80, 208), 0.35), (6, 1, 1))
+    row = sharpness.focal_errors(Constant(), images, K, (32, 96), batch=3)
+    truth = []
+    for start in (0, 3):  # the cameras the function drew: its keys, its batches
+        key = jax.random.fold_in(jax.random.key(0), start)
+        _, cameras = synthesize(key, images[start : start + 3], K[:3], (32, 96), variants=2)
+        truth.append(np.asarray(cameras.f, np.float64))
+    f = np.concatenate(truth)
+    assert row["images"] == 12
+    assert row["bias"] == pytest.approx(np.median((1.2 - f) / f))
+    assert row["median_relative_error"] == pytest.approx(np.median(np.abs(1.2 - f) / f))
+    low = f < 0.9
+    expected_low = np.median((1.2 - f[low]) / f[low]) if low.any() else None
+    assert row["bias_by_f"]["0.6-0.9"] == pytest.approx(expected_low)
+    table = sharpness.markdown({"rows": {"constant": row}})
+    assert table.count("\n") == 3 and "| constant |" in table
