@@ -320,6 +320,9 @@ def test_every_available_method_was_mapped_with_its_camera(quick_run):
         )
         np.testing.assert_allclose(run["camera_params"], first["camera_params"])
         assert run["seconds"] > first["seconds"]
+        # The first pass refined the principal point as well.
+        start_c = start["method"]["colmap_camera"]["params"][1:3]
+        assert not np.allclose(first["camera_params"][1:3], start_c)
     assert rows["deepsup"]["runs"][0]["first_pass"] is None
     assert rows["multitask"]["runs"] == [] and not rows["multitask"]["method"]["available"]
     assert results["verdict"]["multitask"] == {"available": False}

@@ -11,8 +11,9 @@ What depends on the calibration and what does not:
 - Incremental mapping (:func:`map_sequence`) with that camera: fixed (``ba_refine_focal_length``,
   ``ba_refine_extra_params``, ``ba_refine_principal_point`` and the absolute-pose refinements all
   off), or refined from the default guess for COLMAP's own self-calibration (focal length and
-  ``k``; the principal point stays fixed, COLMAP's default). Runs differ by the mapper's random
-  seed (initial-pair and registration RANSAC); each seed is deterministic.
+  ``k``; the principal point stays fixed, COLMAP's default), or, for a ``remap`` row, refined
+  in all of ``f``, ``c`` and ``k`` and then mapped again with the result fixed. Runs differ by
+  the mapper's random seed (initial-pair and registration RANSAC); each seed is deterministic.
 
 Cameras are COLMAP ``SIMPLE_DIVISION`` (``f, cx, cy, k``: jaxcal's model and units, see
 :meth:`jaxcal.Camera.colmap_params`) or ``SIMPLE_PINHOLE`` for the uncalibrated row; one camera is
@@ -54,7 +55,8 @@ class CameraSpec:
     """A COLMAP camera for every frame: ``model``, ``params`` in COLMAP's pixels, whether the
     mapper refines the focal length and ``k`` (COLMAP's self-calibration), and whether the
     sequence is then mapped again from scratch with the camera that refinement converged to,
-    fixed (``remap``; see :func:`remap_with_refined_camera`)."""
+    fixed (``remap``; see :func:`remap_with_refined_camera`); a ``remap`` row's first pass
+    refines the principal point as well."""
 
     model: str
     params: tuple[float, ...]
@@ -221,7 +223,10 @@ def mapper_options(spec: CameraSpec, seed: int, options: ColmapOptions):
     mapping.extract_colors = False
     mapping.ba_refine_focal_length = spec.refine
     mapping.ba_refine_extra_params = spec.refine
-    mapping.ba_refine_principal_point = False
+    # A remapped row's first pass is a full self-calibration: the principal point too (COLMAP
+    # keeps it by default, as it is poorly constrained in general; a long drive with turns
+    # constrains it, and a fixed wrong one is what the second pass would otherwise inherit).
+    mapping.ba_refine_principal_point = spec.remap
     mapping.mapper.abs_pose_refine_focal_length = spec.refine
     mapping.mapper.abs_pose_refine_extra_params = spec.refine
     mapping.ba_global_frames_ratio = options.ba_global_frames_ratio

@@ -5,8 +5,9 @@
 - ``deepsup_refined``: DeepSup's calibration as the starting point of COLMAP's self-calibration
   (the mapper refines ``f`` and ``k`` from it, as in ``colmap_selfcal``): what a good initial
   guess is worth to bundle adjustment. Not the paper's two-step approach, which fixes the camera.
-- ``deepsup_remapped``: ``deepsup_refined``, then the whole sequence mapped again from scratch
-  with the camera that refinement converged to, fixed
+- ``deepsup_remapped``: DeepSup's camera as the start of a full self-calibration (``f``, the
+  principal point and ``k``), then the whole sequence mapped again from scratch with the camera
+  that refinement converged to, fixed
   (:func:`experiments.slam.colmap.remap_with_refined_camera`): calibration by the network and
   bundle adjustment, then the paper's fixed-camera mapping with that calibration.
 - ``handcrafted``: the plumb-line estimator with orthogonal vanishing points ('HandCrafted+OVP',
@@ -55,11 +56,11 @@ LABELS = {
     "deepsup": "jaxcal DeepSup",
     "multitask": "jaxcal MultiTask",
     "deepsup_refined": "jaxcal DeepSup, refined by COLMAP",
-    "deepsup_remapped": "jaxcal DeepSup, refined by COLMAP, then fixed",
+    "deepsup_remapped": "jaxcal DeepSup, refined by COLMAP (f, c, k), then fixed",
     "handcrafted": "HandCrafted+OVP",
     "ground_truth": "Ground truth",
     "colmap_selfcal": "COLMAP self-calibration",
-    "colmap_selfcal_remapped": "COLMAP self-calibration, then fixed",
+    "colmap_selfcal_remapped": "COLMAP self-calibration (f, c, k), then fixed",
     "uncalibrated": "No calibration",
 }
 
@@ -137,7 +138,7 @@ def refined_method(method: Method, key: str, *, remap: bool = False) -> Method:
     spec = dataclasses.replace(method.spec, refine=True, remap=remap)
     note = method.note if method.spec.refine else f"{method.note}; COLMAP refines f and k from it"
     if remap:
-        note += "; then mapped again from scratch with the refined camera fixed"
+        note += "; the principal point refined too; then mapped again with the result fixed"
     return dataclasses.replace(method, key=key, spec=spec, note=note)
 
 

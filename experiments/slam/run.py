@@ -246,8 +246,11 @@ def _refined_text(row: dict, hw) -> str:
     run = figures._median_run(row)
     if run is None or run["camera_params"] is None or len(run["camera_params"]) != 4:
         return ""
-    f_px, _, _, k = run["camera_params"]
-    return f" -> f {f_px / hw[1]:.3f}, lam {k:+.3f}"
+    f_px, cx_px, cy_px, k = run["camera_params"]
+    text = f" -> f {f_px / hw[1]:.3f}, lam {k:+.3f}"
+    if row["method"].get("remapped_fixed"):  # its principal point was refined too
+        text += f", c ({cx_px / hw[1]:.3f}, {cy_px / hw[0]:.3f})"
+    return text
 
 
 def markdown_table(results: dict) -> str:
