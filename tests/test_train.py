@@ -385,6 +385,15 @@ def test_source_focal_sets_the_rendered_intrinsics_of_every_split(tmp_path, monk
         dataclasses.replace(CONFIG, source_focal=0.4, data="folder:x").validate()
 
 
+def test_sources_kept_in_memory_train_the_same_network(tmp_path):
+    plain = _run(tmp_path / "plain")
+    cached = _run(tmp_path / "cached", config=dataclasses.replace(CONFIG, cache_sources=True))
+    a, b = _final_state(tmp_path / "plain"), _final_state(tmp_path / "cached")
+    for x, y in zip(jax.tree.leaves(a["model"]), jax.tree.leaves(b["model"]), strict=True):
+        np.testing.assert_array_equal(x, y)
+    assert plain["final_val"] == cached["final_val"]
+
+
 def test_supersampled_training_images_are_the_box_filtered_warp():
     rng = np.random.default_rng(2)
     batch = {
