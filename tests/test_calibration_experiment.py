@@ -259,32 +259,38 @@ def test_command_line_errors_are_one_line(tmp_path, capsys):
 
 
 def test_sharpness_errors_measure_a_known_bias():
-    import jax
-
     from experiments.calibration import sharpness
-    from jaxcal.synth import centred_intrinsics, synthesize
 
     class Constant:
         """A 'network' that answers f = 1.2 for every image."""
 
         def __call__(self, images):
-            return Camera(np.full(len(images), 1.2), 0.5, 0.5, 0.0)
+            n = len(images)
+            return Camera(np.full(n, 1.2), np.full(n, 0.5), np.full(n, 0.5), np.zeros(n))
 
-    rng = np.random.default_rng(0)
-    images = rng.integers(0, 256, (6, 80, 208, 3), dtype=np.uint8)
-    K = np.tile(centred_intrinsics((80, 208), 0.35), (6, 1, 1))
-    row = sharpness.focal_errors(Constant(), images, K, (32, 96), batch=3)
-    truth = []
-    for start in (0, 3):  # the cameras the function drew: its keys, its batches
-        key = jax.random.fold_in(jax.random.key(0), start)
-        _, cameras = synthesize(key, images[start : start + 3], K[:3], (32, 96), variants=2)
-        truth.append(np.asarray(cameras.f, np.float64))
-    f = np.concatenate(truth)
-    assert row["images"] == 12
+    f = np.array([0.7, 0.8, 1.0, 1.3, 1.6, 1.8])
+    labels = np.stack([f, np.full(6, 0.5), np.full(6, 0.5), np.full(6, -0.3)], 1)
+    images = np.zeros((6, 32, 96, 3), np.uint8)
+    row = sharpness.focal_errors(Constant(), data.TestSet("t", images, labels, {}))
+    assert row["images"] == 6
     assert row["bias"] == pytest.approx(np.median((1.2 - f) / f))
     assert row["median_relative_error"] == pytest.approx(np.median(np.abs(1.2 - f) / f))
-    low = f < 0.9
-    expected_low = np.median((1.2 - f[low]) / f[low]) if low.any() else None
-    assert row["bias_by_f"]["0.6-0.9"] == pytest.approx(expected_low)
+    assert row["bias_by_f"]["0.6-0.9"] == pytest.approx(np.median([0.5 / 0.7, 0.4 / 0.8]))
+    assert row["bias_by_f"]["1.5-1.8"] == pytest.approx(np.median([-0.4 / 1.6, -0.6 / 1.8]))
     table = sharpness.markdown({"rows": {"constant": row}})
     assert table.count("\n") == 3 and "| constant |" in table
+
+
+def test_supersampled_test_set_is_the_box_filtered_larger_one():
+    rng = np.random.default_rng(0)
+    records = [
+        {"image": rng.integers(0, 256, (80, 208, 3), dtype=np.uint8), "K": K}
+        for K in [np.array([[72.8, 0, 103.5], [0, 72.8, 39.5], [0, 0, 1]], np.float32)] * 4
+    ]
+    options = dict(n_scenes=0, views_per_scene=0, variants=2, source_hw=(80, 208), source=records)
+    small = data.synthetic_test_set(out_hw=(32, 96), supersample=2, **options)
+    large = data.synthetic_test_set(out_hw=(64, 192), **options)
+    assert small.images.shape == (8, 32, 96, 3) and small.info["supersample"] == 2
+    np.testing.assert_allclose(small.labels[:, 0], large.labels[:, 0], rtol=1e-5)  # f
+    block = large.images.astype(np.float64).reshape(8, 32, 2, 96, 2, 3).mean((2, 4))
+    assert np.abs(small.images - block).max() <= 1.0  # each rounded to uint8 once

@@ -67,13 +67,15 @@ def synthetic_test_set(
     cache_dir: str | None = None,
     source=None,
     batch_sources: int = 4,
+    supersample: int = 1,
 ) -> TestSet:
     """``n_scenes x views_per_scene`` test-split views, ``variants`` random cameras each.
 
     ``source_focal`` renders the street views with that normalized focal length (a wider lens
     than the default KITTI-like one, as the ``cpu`` training preset does). ``source`` (a data
     source of ``{"image", "K"}`` records) replaces the streets source; the cameras come from
-    ``jax.random.key(seed)``, one fold per batch of sources."""
+    ``jax.random.key(seed)``, one fold per batch of sources; ``supersample`` goes to
+    :func:`jaxcal.synthesize`."""
     import jax
 
     from jaxcal.synth import synthesize
@@ -92,7 +94,11 @@ def synthetic_test_set(
             views_per_scene=views_per_scene,
             **options,
         )
-    warp = jax.jit(functools.partial(synthesize, out_hw=tuple(out_hw), variants=variants))
+    warp = jax.jit(
+        functools.partial(
+            synthesize, out_hw=tuple(out_hw), variants=variants, supersample=supersample
+        )
+    )
     key = jax.random.key(seed)
     images, labels = [], []
     for start in range(0, len(source), batch_sources):
@@ -116,6 +122,7 @@ def synthetic_test_set(
         "out_hw": list(out_hw),
         "source_focal": source_focal,
         "seed": seed,
+        "supersample": supersample,
     }
     return TestSet("synthetic", np.concatenate(images), np.concatenate(labels), info)
 

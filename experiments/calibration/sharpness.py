@@ -34,7 +34,7 @@ F_BINS = ((0.6, 0.9), (0.9, 1.2), (1.2, 1.5), (1.5, 1.8))
 NETWORK_HW = (64, 192)
 
 
-def _sources(split: str, hw, count: int):
+def _records(split: str, hw, count: int) -> list[dict]:
     from jaxcal import configs, train
     from jaxcal.data import make_source
     from jaxcal.synth import centred_intrinsics
@@ -45,41 +45,32 @@ def _sources(split: str, hw, count: int):
         spec = f"streets:{train.streets_cache_dir()}"
         K = centred_intrinsics(hw, 0.35)
         source = make_source(spec, split="test", size=hw, n_scenes=50, views_per_scene=2, K=K)
-    records = [source[i] for i in range(min(count, len(source)))]
-    images = np.stack([r["image"] for r in records])
-    return images, np.stack([np.asarray(r["K"], np.float32) for r in records])
+    return [source[i] for i in range(min(count, len(source)))]
 
 
-def _area_halved(images, K):
+def _area_halved(records: list[dict]) -> list[dict]:
     import cv2
 
     from jaxcal.data.images import resize_K
 
-    hw = images.shape[1:3]
-    half = (hw[0] // 2, hw[1] // 2)
-    small = np.stack([cv2.resize(i, half[::-1], interpolation=cv2.INTER_AREA) for i in images])
-    return small, np.stack([resize_K(k, hw, half).astype(np.float32) for k in K])
+    halved = []
+    for record in records:
+        hw = record["image"].shape[:2]
+        half = (hw[0] // 2, hw[1] // 2)
+        image = cv2.resize(record["image"], half[::-1], interpolation=cv2.INTER_AREA)
+        halved.append({"image": image, "K": resize_K(record["K"], hw, half).astype(np.float32)})
+    return halved
 
 
-def focal_errors(predictor, images, K, out_hw, *, supersample=1, seed=0, batch=8) -> dict:
-    """The network's ``f`` on two random cameras per source: errors overall and by true ``f``."""
-    import functools
+def focal_errors(predictor, test_set) -> dict:
+    """The network's ``f`` on a :class:`experiments.calibration.data.TestSet`: the median
+    relative and signed errors, overall and by true ``f``."""
+    from experiments.calibration.networks import predict_parameters
+    from jaxcal.camera import PARAMETER_NAMES
 
-    import jax
-
-    from jaxcal.synth import synthesize
-
-    warp = jax.jit(
-        functools.partial(synthesize, out_hw=tuple(out_hw), variants=2, supersample=supersample)
-    )
-    truth, predicted = [], []
-    for start in range(0, len(images), batch):
-        key = jax.random.fold_in(jax.random.key(seed), start)
-        warped, cameras = warp(key, images[start : start + batch], K[start : start + batch])
-        quantized = np.clip(np.round(np.asarray(warped) * 255.0), 0, 255).astype(np.uint8)
-        predicted.append(np.asarray(predictor(quantized).f, np.float64))
-        truth.append(np.asarray(cameras.f, np.float64))
-    f, estimate = np.concatenate(truth), np.concatenate(predicted)
+    column = PARAMETER_NAMES.index("f")
+    f = test_set.labels[:, column]
+    estimate = predict_parameters(predictor, test_set.images)[:, column]
     signed = (estimate - f) / f
     by_bin = {}
     for low, high in F_BINS:
@@ -94,23 +85,31 @@ def focal_errors(predictor, images, K, out_hw, *, supersample=1, seed=0, batch=8
 
 
 def run(checkpoint: str | None, count: int) -> dict:
+    from experiments.calibration.data import synthetic_test_set
     from jaxcal.inference import load_predictor
 
     predictor = load_predictor(checkpoint)
-    val_images, val_K = _sources("val", None, count)
-    test_images, test_K = _sources("test", (640, 1660), count)
-    halved = _area_halved(test_images, test_K)
+    val = _records("val", None, count)
+    test = _records("test", (640, 1660), count)
     rows = {
-        "val, direct": (val_images, val_K, NETWORK_HW, 1),
-        "val, supersample 3": (val_images, val_K, NETWORK_HW, 3),
-        "val, 320x960 + resize": (val_images, val_K, (320, 960), 1),
-        "test 640x1660, area to 320x830": (*halved, (320, 960), 1),
-        "test 640x1660": (test_images, test_K, (320, 960), 1),
+        "val, direct": (val, NETWORK_HW, 1),
+        "val, supersample 3": (val, NETWORK_HW, 3),
+        "val, 320x960 + resize": (val, (320, 960), 1),
+        "test 640x1660, area to 320x830": (_area_halved(test), (320, 960), 1),
+        "test 640x1660": (test, (320, 960), 1),
     }
-    results = {
-        name: focal_errors(predictor, images, K, out_hw, supersample=supersample)
-        for name, (images, K, out_hw, supersample) in rows.items()
-    }
+    results = {}
+    for name, (records, out_hw, supersample) in rows.items():
+        test_set = synthetic_test_set(
+            n_scenes=0,
+            views_per_scene=0,
+            variants=2,
+            out_hw=out_hw,
+            source_hw=records[0]["image"].shape[:2],
+            source=records,
+            supersample=supersample,
+        )
+        results[name] = focal_errors(predictor, test_set)
     return {"checkpoint": predictor.checkpoint, "sources_per_row": count, "rows": results}
 
 
