@@ -110,7 +110,9 @@ def run(checkpoint: str | None, count: int) -> dict:
             supersample=supersample,
         )
         results[name] = focal_errors(predictor, test_set)
-    return {"checkpoint": predictor.checkpoint, "sources_per_row": count, "rows": results}
+    # The shipped model by name, not by where the package happens to be installed.
+    name = checkpoint if checkpoint is not None else "the shipped model"
+    return {"checkpoint": name, "sources_per_row": count, "rows": results}
 
 
 def markdown(results: dict) -> str:
