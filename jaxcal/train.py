@@ -71,7 +71,13 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from jaxcal import checkpoints, compilation, models
 from jaxcal.augment import AugmentConfig, augment
-from jaxcal.configs import PRESETS, TrainConfig, config_from_dict, with_focal_range
+from jaxcal.configs import (
+    PRESETS,
+    TrainConfig,
+    config_from_dict,
+    with_focal_range,
+    with_train_scenes,
+)
 from jaxcal.data import loader
 from jaxcal.data.loader import InMemoryDataSource
 from jaxcal.synth import centred_intrinsics
@@ -908,6 +914,11 @@ def parse_args(argv=None) -> argparse.Namespace:
         metavar=("LOW", "HIGH"),
         help="draw the synthetic cameras' f from [LOW, HIGH] (default: the heads' range)",
     )
+    parser.add_argument(
+        "--scenes",
+        type=int,
+        help="street scenes in the training split (streets data; default: the preset's)",
+    )
     parser.add_argument("--seed", type=int)
     parser.add_argument("--source-records", type=int, help="train on the first N sources")
     parser.add_argument("--val-images", type=int)
@@ -957,6 +968,8 @@ def resolve_config(args: argparse.Namespace, workdir: pathlib.Path) -> TrainConf
     config = dataclasses.replace(base, **overrides)
     if args.focal_range is not None:
         config = with_focal_range(config, *args.focal_range)
+    if args.scenes is not None:
+        config = with_train_scenes(config, args.scenes)
     return config.validate()
 
 

@@ -1,5 +1,6 @@
 """The streets source: split seeds, record layout, the on-disk pool, make_source specs."""
 
+import dataclasses
 import json
 
 import cv2
@@ -146,3 +147,25 @@ def test_real_renderer_at_a_tiny_size(tmp_path):
     assert element["pose"].shape == (4, 4)
     reread = StreetsSource("val", size=size, n_scenes=2, views_per_scene=1, cache_dir=tmp_path)[1]
     np.testing.assert_array_equal(reread["image"], element["image"])
+
+
+def test_pool_cli_renders_the_pool_that_training_reads(renderer, tmp_path):
+    # python -m jaxcal.data.streets with --focal and --render-scale fills the very pool that
+    # python -m jaxcal.train --source-focal --source-render-scale then reads without rendering.
+    from jaxcal import train
+    from jaxcal.data import streets
+
+    cli = ["--cache", str(tmp_path), "--split", "test", "--size", "12", "36", "--scenes", "2"]
+    assert streets.main([*cli, "--views", "1", "--focal", "0.35", "--render-scale", "2"]) == 0
+    assert sorted(renderer.calls) == [(0, 0), (1, 0)]
+    config = train.PRESETS["smoke"]
+    config = dataclasses.replace(
+        config, data=f"streets:{tmp_path}", source_hw=(12, 36), source_focal=0.35,
+        source_render_scale=2,
+    )  # fmt: skip
+    source = train.make_data_source(config, "test")
+    renderer.calls.clear()
+    assert source[0]["image"].shape == (12, 36, 3) and renderer.calls == []
+    assert len(list(source.pool_dir().glob("*.png"))) == 2
+    with pytest.raises(SystemExit):
+        streets.main([*cli, "--render-scale", "0"])

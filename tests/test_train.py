@@ -442,3 +442,17 @@ def test_focal_range_widens_the_synthesis_but_not_the_heads(tmp_path):
     assert np.asarray(paper["f"]).min() >= 0.6
     with pytest.raises(ValueError, match=r"synthesis_ranges: f needs finite low < high"):
         with_focal_range(CONFIG, 0.9, 0.5).validate()
+
+
+def test_scenes_flag_sets_the_training_split_and_its_records(tmp_path):
+    args = train.parse_args(["--preset", "cpu", "--scenes", "3000"])
+    config = train.resolve_config(args, tmp_path)
+    assert dict(config.source_options) == {"n_scenes": 3000, "views_per_scene": 2}
+    assert config_from_dict(json.loads(json.dumps(config.to_json_dict()))) == config
+    source = train.make_data_source(config, "train")
+    assert len(source) == 6000 and source.scene_and_view(2999) == (3999, 0)
+    assert source.scene_and_view(3000) == (1000, 1)  # the first records are new scenes, not views
+    assert source.pool_dir() == train.make_data_source(train.PRESETS["cpu"], "train").pool_dir()
+    folder = train.parse_args(["--preset", "cpu", "--data", f"folder:{tmp_path}", "--scenes", "9"])
+    with pytest.raises(ValueError, match="scenes apply to --data streets, not 'folder:"):
+        train.resolve_config(folder, tmp_path)

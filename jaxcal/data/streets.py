@@ -237,6 +237,8 @@ def main(argv=None) -> int:
     """``python -m jaxcal.data.streets --cache DIR``: render a split's pool ahead of training."""
     import argparse
 
+    from jaxcal.synth import centred_intrinsics  # jax: only here, not in the loader's workers
+
     parser = argparse.ArgumentParser(
         prog="python -m jaxcal.data.streets",
         description="Render the street views of a split into an on-disk pool (PNG + JSON).",
@@ -246,6 +248,18 @@ def main(argv=None) -> int:
     parser.add_argument("--size", type=int, nargs=2, default=(375, 1242), metavar=("H", "W"))
     parser.add_argument("--scenes", type=int, help="scenes in the split (default per split)")
     parser.add_argument("--views", type=int, help="views per scene (default per split)")
+    parser.add_argument(
+        "--focal",
+        type=float,
+        help="f_px / W of a centred camera (as python -m jaxcal.train --source-focal; "
+        "default: KITTI's intrinsics scaled to --size)",
+    )
+    parser.add_argument(
+        "--render-scale",
+        type=int,
+        default=1,
+        help="render this much larger, area-average down (as --source-render-scale)",
+    )
     parser.add_argument("--workers", type=int, default=0, help="rendering processes")
     args = parser.parse_args(argv)
     try:
@@ -254,7 +268,9 @@ def main(argv=None) -> int:
             size=tuple(args.size),
             n_scenes=args.scenes,
             views_per_scene=args.views,
+            K=None if args.focal is None else centred_intrinsics(args.size, args.focal),
             cache_dir=args.cache,
+            render_scale=args.render_scale,
         )
     except ValueError as error:
         parser.error(str(error))
