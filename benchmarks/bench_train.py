@@ -319,15 +319,25 @@ def images_per_second(fn, batch, steps):
     return batch * steps / (time.perf_counter() - wall), batch * steps / (time.process_time() - cpu)
 
 
+def round_orders(names: list, rounds: int) -> list[list]:
+    """The contenders' order in each round, rotated one place per round: the one timed first
+    after another framework's threads ran lost in every fixed order, so each takes that place
+    equally often (with ``rounds`` a multiple of the contenders' count)."""
+    return [names[r % len(names) :] + names[: r % len(names)] for r in range(rounds)]
+
+
 def measure(contenders: dict, batch: int, rounds: int, steps: int) -> dict:
-    """Warm every contender, then alternate rounds; per contender the median and range."""
+    """Warm every contender, then rounds in rotated orders, each timing preceded by one untimed
+    call of the same contender (its thread pool and caches warm again after the other one's);
+    per contender the median and range."""
     for fn in contenders.values():
         fn()
         fn()
     samples = {name: [] for name in contenders}
-    for _ in range(rounds):
-        for name, fn in contenders.items():
-            samples[name].append(images_per_second(fn, batch, steps))
+    for order in round_orders(list(contenders), rounds):
+        for name in order:
+            contenders[name]()
+            samples[name].append(images_per_second(contenders[name], batch, steps))
     return {
         name: {
             "median": statistics.median(w for w, _ in v),
