@@ -24,7 +24,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from test_inference import write_tiny_checkpoint  # noqa: E402
 from test_kitti import write_date, write_drive  # noqa: E402
 
-from experiments.slam import colmap, evaluate, methods, sequence  # noqa: E402
+from experiments.slam import camera_probe, colmap, evaluate, methods, sequence  # noqa: E402
 from experiments.slam import run as slam  # noqa: E402
 from jaxcal.camera import Camera  # noqa: E402
 from jaxcal.distortion import distort  # noqa: E402
@@ -350,3 +350,54 @@ def test_a_straight_drive_is_refused_before_mapping():
         sequence.check_alignable(poses, "straight")
     poses[6:, 0, 3] = np.arange(4.0)  # a turn
     sequence.check_alignable(poses, "turning")
+
+
+# ---- the camera probe -------------------------------------------------------------------------
+
+
+def test_probe_spread_is_the_median_and_its_relative_error():
+    rows = np.array([[0.5, 0.5, 0.5, -0.2], [0.6, 0.5, 0.5, -0.4], [0.7, 0.5, 0.5, -0.9]])
+    summary = camera_probe.spread(rows, Camera(0.58, 0.5, 0.5, -0.39))
+    assert summary["f"]["median"] == pytest.approx(0.6)
+    assert summary["f"]["median_relative_error"] == pytest.approx(0.02 / 0.58)
+    assert summary["lam"]["median_relative_error"] == pytest.approx(0.01 / 0.39)
+    assert summary["f"]["p10"] == pytest.approx(0.52) and summary["f"]["p90"] == pytest.approx(0.68)
+
+
+def test_probe_sees_other_scenes_through_the_drive_camera(tmp_path, monkeypatch):
+    import jaxcal.scenes
+
+    asked = []
+
+    def render_views(seed, n_views, *, size, K=None, view_seed=0, **options):
+        asked.append((seed, tuple(size), np.asarray(K, np.float64)))
+        return render_stand_in(seed, n_views, size=size, K=np.asarray(K, np.float32))
+
+    monkeypatch.setattr(jaxcal.scenes, "render_views", render_views, raising=False)
+    checkpoint = write_tiny_checkpoint(tmp_path / "tiny.safetensors")
+    config = slam.SlamConfig(
+        checkpoints=(str(checkpoint),), n_frames=12, calib_frames=6, hw=(96, 320)
+    )
+    results = camera_probe.probe(config, 4, renderer=render_stand_in)
+    camera = sequence.study_camera(config.lam)
+    K_src, src_hw = sequence.source_rig(camera, config.hw)
+    # The other scenes: test-split seeds, not the drive's, rendered with the drive's own rig.
+    seeds = results["other_scenes"]["scene_seeds"]
+    assert [seed for seed, _, _ in asked] == seeds == [0, 1, 2, 3] and config.seed not in seeds
+    for _, size, K in asked:
+        assert size == src_hw
+        np.testing.assert_allclose(K, K_src, atol=1e-4)
+    row = results["networks"]["deepsup"]
+    assert results["drive"]["frames"] == 6 and results["true_camera"]["lam"] == config.lam
+    # Each set's figures are the network's own predictions on those frames (frame by frame).
+    from experiments.calibration.networks import load_networks, predict_parameters
+
+    frames, _ = camera_probe.other_scene_frames(camera, config.hw, 4)
+    predictor = load_networks((str(checkpoint),))["deepsup"].predictor
+    expected = camera_probe.spread(predict_parameters(predictor, frames), camera)
+    for name in camera_probe.PROBED:
+        assert row["other_scenes"][name] == pytest.approx(expected[name])
+    table = camera_probe.markdown_table(results)
+    assert "| deepsup | drive |" in table and "| deepsup | other scenes |" in table
+    with pytest.raises(ValueError, match="views must be positive, got 0"):
+        camera_probe.other_scene_frames(camera, config.hw, 0)
