@@ -44,6 +44,9 @@ class Network:
         }
 
 
+SHIPPED_NAME = "jaxcal/assets/model.safetensors"
+
+
 def load_networks(checkpoints) -> dict[str, Network]:
     """``{"deepsup": Network, "multitask": Network}`` from the given checkpoint paths."""
     from jaxcal.inference import DEFAULT_CHECKPOINT, load_predictor
@@ -51,6 +54,8 @@ def load_networks(checkpoints) -> dict[str, Network]:
     paths = [str(p) for p in checkpoints or ()]
     if not paths and DEFAULT_CHECKPOINT.is_file():
         paths = [str(DEFAULT_CHECKPOINT)]
+    # The shipped model is named as in the repository, not by where it is installed.
+    shown = {str(DEFAULT_CHECKPOINT): SHIPPED_NAME}
     networks: dict[str, Network] = {}
     failures = []
     for path in paths:
@@ -68,7 +73,7 @@ def load_networks(checkpoints) -> dict[str, Network]:
                 f"two {MODEL_LABELS[model]} checkpoints given ({networks[model].checkpoint} and "
                 f"{path}): pass one per architecture"
             )
-        networks[model] = Network(model, predictor, path)
+        networks[model] = Network(model, predictor, shown.get(path, path))
     for model, label in MODEL_LABELS.items():
         if model not in networks:
             reason = f"no {label} checkpoint given (--checkpoint PATH)"

@@ -83,9 +83,7 @@ def probe(config: slam.SlamConfig, n_views: int, *, renderer=None, cache_dir=Non
     from experiments.calibration.networks import load_networks, predict_parameters
 
     started = time.perf_counter()
-    networks = load_networks(config.checkpoints)
-    if not networks:
-        raise ValueError("no checkpoint given (--checkpoint PATH)")
+    networks = load_networks(config.checkpoints)  # none given: the shipped model
     drive = slam.load_sequence(config, renderer)
     drive_frames = drive.frames[: config.calib_frames]
     others, seeds = other_scene_frames(drive.camera, drive.hw, n_views, cache_dir=cache_dir)
