@@ -114,7 +114,8 @@ def markdown_table(results: dict) -> str:
         f"the drive's first {results['drive']['frames']} frames against "
         f"{results['other_scenes']['views']} views of other test scenes through the same camera.",
         "",
-        "| network | images | f median (p10 to p90) | f error | lam median (p10 to p90) | lam error |",
+        "| network | images | f median (p10 to p90) | f error "
+        "| lam median (p10 to p90) | lam error |",
         "| --- | --- | --- | --- | --- | --- |",
     ]
     for name, row in results["networks"].items():
@@ -123,9 +124,9 @@ def markdown_table(results: dict) -> str:
             continue
         for key in ("drive", "other_scenes"):
             cells = [
-                f"{row[key][p]['median']:.3f} ({row[key][p]['p10']:.3f} to {row[key][p]['p90']:.3f})"
-                f" | {row[key][p]['median_relative_error']:.3f}"
-                for p in PROBED
+                f"{s['median']:.3f} ({s['p10']:.3f} to {s['p90']:.3f}) "
+                f"| {s['median_relative_error']:.3f}"
+                for s in (row[key][p] for p in PROBED)
             ]
             lines.append(f"| {name} | {key.replace('_', ' ')} | " + " | ".join(cells) + " |")
     return "\n".join(lines) + "\n"
