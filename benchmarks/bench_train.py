@@ -10,9 +10,11 @@ jaxcal: :class:`jaxcal.models.DeepSup` through the functional jit boundary of
 :mod:`jaxcal.train` (state donated). PyTorch: torch's eager CPU kernels (oneDNN), ``channels_last``
 tensors and model, the same layers — :func:`jaxcal.torch_convert.torch_resnet34` plus the
 position-keeping heads written out below — ``torch.optim.Adam``. Both get every CPU thread.
-Rounds alternate between the two so that load from other processes on a shared machine falls on
-both alike; the figure is the median over rounds, and the spread (min-max over rounds) is
-printed next to it.
+Rounds alternate between the contenders so that load from other processes on a shared machine
+falls on all alike, in an order rotated one place per round (the one timed first after another
+framework's threads had run lost in every fixed order; each timing follows one untimed call of
+its own contender); the figure is the median over rounds, and the spread (min-max over rounds)
+is printed next to it. The figures below were measured in fixed orders.
 
 Variants (``--variants``): ``jaxcal`` (float32 as jaxcal trains: its compiler options,
 :mod:`jaxcal.compilation` -- YNNPACK keeps the reductions, the convolutions run on Eigen -- and
