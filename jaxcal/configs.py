@@ -227,8 +227,9 @@ PRESETS = {
     #   fixed budget the decay buys the final accuracy that a constant rate leaves on the table;
     #   the shipped model went on with --init jaxcal:RUN --epochs 25 (another 500K images);
     # - photometric augmentation (jaxcal.augment defaults) for the step from rendered to real.
-    # What it reaches (jaxcal/assets/MODEL_CARD.md): absolute lam error 0.16 (a constant guess:
-    # 0.25), f median relative error 0.10-0.15; the principal point is not learnt.
+    # What it reaches (jaxcal/assets/MODEL_CARD.md; the shipped model went on to sharp sources and
+    # then --scenes 4000): absolute lam error 0.10-0.14 (a constant guess: 0.25), f median
+    # relative error 0.09-0.12; the principal point is not learnt.
     "cpu": TrainConfig(
         preset="cpu",
         width=16,
