@@ -59,6 +59,14 @@ the train figures more than the levers did (the variant timed first in a round l
 runs): no lever closes the training gap. Inference: ``jaxcal`` 0.85x / 0.72x,
 ``jaxcal-concurrent`` 0.94x / 0.92x, ``jaxcal-vec512`` 0.99x / 0.93x, ``jaxcal-fast-math``
 1.00x: the 512-bit vectors and the concurrency scheduler helped inference in both orders.
+
+In rotated rounds (``--sizes 128x384 --rounds 4 --steps 2 --variants jaxcal jaxcal-vec512
+jaxcal-concurrent``, idle cores): train ``jaxcal`` 6.46 img/s (0.69x PyTorch's 9.32),
+``jaxcal-vec512`` 0.62x, ``jaxcal-concurrent`` **0.76x**; inference ``jaxcal`` 24.4 img/s
+(0.73x PyTorch's 33.5), ``jaxcal-vec512`` 0.83x, ``jaxcal-concurrent`` **0.83x**. The
+concurrency scheduler led ``jaxcal`` on inference in all three runs (+11 %, +28 %, +14 %) and on
+training in two of three (+33 %, -5 %, +10 %): the candidate for ``jaxcal.compilation``'s
+options. Neither reaches 1.0x.
 """
 
 from __future__ import annotations
