@@ -444,7 +444,8 @@ def test_focal_range_widens_the_synthesis_but_not_the_heads(tmp_path):
         with_focal_range(CONFIG, 0.9, 0.5).validate()
 
 
-def test_scenes_flag_sets_the_training_split_and_its_records(tmp_path):
+def test_scenes_flag_sets_the_training_split_and_its_records(tmp_path, monkeypatch):
+    monkeypatch.setenv("JAXCAL_CACHE", str(tmp_path))  # pool_dir() writes the pool's key there
     args = train.parse_args(["--preset", "cpu", "--scenes", "3000"])
     config = train.resolve_config(args, tmp_path)
     assert dict(config.source_options) == {"n_scenes": 3000, "views_per_scene": 2}
