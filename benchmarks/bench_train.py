@@ -147,6 +147,13 @@ JAX_VARIANTS = {
         _jaxcal_options(xla_cpu_scheduler_type="CPU_SCHEDULER_TYPE_CONCURRENCY_OPTIMIZED"),
         True,
     ),
+    # jaxcal before the concurrency scheduler joined its options (the figures above that name
+    # ``jaxcal`` were measured so; ``jaxcal-concurrent`` is jaxcal as it is now).
+    "jaxcal-default-scheduler": (
+        "float32",
+        _jaxcal_options(xla_cpu_scheduler_type="CPU_SCHEDULER_TYPE_DEFAULT"),
+        True,
+    ),
     "jaxcal-vec512": ("float32", _jaxcal_options(xla_cpu_prefer_vector_width=512), True),
     "jaxcal-fast-math": ("float32", _jaxcal_options(xla_cpu_enable_fast_math=True), True),
     "jaxcal-onednn": ("float32", _jaxcal_options(xla_cpu_use_onednn=True), True),

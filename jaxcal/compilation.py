@@ -19,6 +19,12 @@ tensor). :func:`weight_gradient_input` keeps them apart on CPU by passing each c
 input through a one-trip loop when (and only when) it is differentiated; the ResNet-34 train
 step ran 5 % and 16 % faster at 128x384 in two runs, 18 % at 320x960
 (``benchmarks/bench_train.py``).
+
+XLA's concurrency-optimized scheduler orders the thunks so that independent ones (a weight
+gradient beside the next input gradient, the two heads) run side by side; it changes the order,
+not the arithmetic. Against the default scheduler it was ahead on inference in three runs of
+``benchmarks/bench_train.py`` at 128x384 (+11 %, +28 %, +14 %) and on the training step in two
+of three (+33 %, -5 %, +10 %).
 """
 
 from __future__ import annotations
@@ -30,21 +36,33 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-CPU_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_REDUCE"}
+YNN_OPTIONS = {"xla_cpu_experimental_ynn_fusion_type": "LIBRARY_FUSION_TYPE_REDUCE"}
+CPU_OPTIONS = {
+    **YNN_OPTIONS,
+    "xla_cpu_scheduler_type": "CPU_SCHEDULER_TYPE_CONCURRENCY_OPTIMIZED",
+}
+
+
+def _compiles_with(options: dict) -> bool:
+    try:
+        jax.jit(lambda x: x + 1, compiler_options=options).lower(np.float32(0)).compile()
+    except Exception as error:  # an XLA without the option: "No such compile option"
+        if "compile option" not in str(error):
+            raise
+        return False
+    return True
 
 
 @functools.cache
 def compiler_options() -> dict | None:
-    """The ``compiler_options`` for ``jax.jit`` on the default backend (``None``: XLA's own)."""
+    """The ``compiler_options`` for ``jax.jit`` on the default backend (``None``: XLA's own):
+    on CPU :data:`CPU_OPTIONS`, or the YNNPACK option alone where XLA lacks the scheduler."""
     if jax.default_backend() != "cpu":
         return None
-    try:
-        jax.jit(lambda x: x + 1, compiler_options=CPU_OPTIONS).lower(np.float32(0)).compile()
-    except Exception as error:  # an XLA without the option: "No such compile option"
-        if "compile option" not in str(error):
-            raise
-        return None
-    return dict(CPU_OPTIONS)
+    for options in (CPU_OPTIONS, YNN_OPTIONS):
+        if _compiles_with(options):
+            return dict(options)
+    return None
 
 
 def jit(fun, **kwargs):

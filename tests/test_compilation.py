@@ -74,3 +74,24 @@ def test_fusion_barrier_only_under_differentiation_and_changes_nothing():
     np.testing.assert_array_equal(gradient, 2 * np.ones(x.shape))
     value, _ = jax.vjp(compilation.weight_gradient_input, nan)
     np.testing.assert_array_equal(value, nan)
+
+
+def test_an_xla_without_the_scheduler_keeps_the_ynnpack_option(monkeypatch):
+    """The scheduler and the YNNPACK option are tried together, then the YNNPACK one alone: an
+    XLA that lacks the newer option must not lose the older one."""
+
+    def compiles_with(options):
+        return "xla_cpu_scheduler_type" not in options
+
+    monkeypatch.setattr(compilation, "_compiles_with", compiles_with)
+    compilation.compiler_options.cache_clear()
+    try:
+        assert compilation.compiler_options() == compilation.YNN_OPTIONS
+        monkeypatch.setattr(compilation, "_compiles_with", lambda options: False)
+        compilation.compiler_options.cache_clear()
+        assert compilation.compiler_options() is None
+    finally:
+        monkeypatch.undo()
+        compilation.compiler_options.cache_clear()
+    assert compilation.compiler_options() == compilation.CPU_OPTIONS
+    assert compilation.CPU_OPTIONS["xla_cpu_scheduler_type"].endswith("CONCURRENCY_OPTIMIZED")
