@@ -66,7 +66,11 @@ jaxcal-concurrent``, idle cores): train ``jaxcal`` 6.46 img/s (0.69x PyTorch's 9
 (0.73x PyTorch's 33.5), ``jaxcal-vec512`` 0.83x, ``jaxcal-concurrent`` **0.83x**. The
 concurrency scheduler led ``jaxcal`` on inference in all three runs (+11 %, +28 %, +14 %) and on
 training in two of three (+33 %, -5 %, +10 %): the candidate for ``jaxcal.compilation``'s
-options. Neither reaches 1.0x.
+options. Neither reaches 1.0x. After the switch (``--variants jaxcal jaxcal-default-scheduler``,
+the same flags): train 6.96 against 6.45 img/s (0.84x against 0.77x PyTorch's 8.32), inference
+26.3 against 29.1 (0.73x against 0.81x PyTorch's 36.1): on inference the fourth run went the
+other way (-10 %), so the scheduler's inference gain is within the machine's drift; on training
+it led three runs of four.
 """
 
 from __future__ import annotations

@@ -23,8 +23,8 @@ step ran 5 % and 16 % faster at 128x384 in two runs, 18 % at 320x960
 XLA's concurrency-optimized scheduler orders the thunks so that independent ones (a weight
 gradient beside the next input gradient, the two heads) run side by side; it changes the order,
 not the arithmetic. Against the default scheduler it was ahead on inference in three runs of
-``benchmarks/bench_train.py`` at 128x384 (+11 %, +28 %, +14 %) and on the training step in two
-of three (+33 %, -5 %, +10 %).
+``benchmarks/bench_train.py`` at 128x384 (+11 %, +28 %, +14 %; a fourth run -10 %) and on
+the training step in three of four (+33 %, -5 %, +10 %, +8 %).
 """
 
 from __future__ import annotations
