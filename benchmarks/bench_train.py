@@ -133,8 +133,8 @@ def _jaxcal_options(**extra) -> dict:
 # jaxcal variants: (compute dtype, XLA compiler options of the jitted programs, whether the
 # convolutions' inputs pass jaxcal's fusion barrier when differentiated).
 JAX_VARIANTS = {
-    # jaxcal as it trains: YNNPACK keeps the reductions, the convolutions go to Eigen
-    # (jaxcal.compilation), the fusion barrier on.
+    # jaxcal as it trains: YNNPACK keeps the reductions, the convolutions go to Eigen, the
+    # concurrency scheduler (jaxcal.compilation), the fusion barrier on.
     "jaxcal": ("float32", compilation.compiler_options(), True),
     "jaxcal-bf16": ("bfloat16", compilation.compiler_options(), True),
     # jaxcal's compiler options without the fusion barrier.
@@ -143,25 +143,21 @@ JAX_VARIANTS = {
     "jaxcal-xla-default": ("float32", None, False),
     # YNNPACK off: Eigen convolutions, XLA's own reductions (slow over the batch axes).
     "jaxcal-ynn-off": ("float32", {"xla_cpu_experimental_ynn_fusion_type": ""}, False),
-    # as jaxcal, with one more XLA lever each: independent thunks run concurrently (a weight
-    # gradient beside the next input gradient), 512-bit vectors in XLA's own loops, fast math,
-    # the convolutions through oneDNN.
-    "jaxcal-concurrent": (
-        "float32",
-        _jaxcal_options(xla_cpu_scheduler_type="CPU_SCHEDULER_TYPE_CONCURRENCY_OPTIMIZED"),
-        True,
-    ),
     # jaxcal before the concurrency scheduler joined its options (the figures above that name
-    # ``jaxcal`` were measured so; ``jaxcal-concurrent`` is jaxcal as it is now).
+    # ``jaxcal`` were measured so).
     "jaxcal-default-scheduler": (
         "float32",
         _jaxcal_options(xla_cpu_scheduler_type="CPU_SCHEDULER_TYPE_DEFAULT"),
         True,
     ),
+    # as jaxcal, with one more XLA lever each: 512-bit vectors in XLA's own loops, fast math,
+    # the convolutions through oneDNN.
     "jaxcal-vec512": ("float32", _jaxcal_options(xla_cpu_prefer_vector_width=512), True),
     "jaxcal-fast-math": ("float32", _jaxcal_options(xla_cpu_enable_fast_math=True), True),
     "jaxcal-onednn": ("float32", _jaxcal_options(xla_cpu_use_onednn=True), True),
 }
+# The figures above name jaxcal plus the concurrency scheduler so; it is in jaxcal's options now.
+JAX_VARIANTS["jaxcal-concurrent"] = JAX_VARIANTS["jaxcal"]
 
 
 def fusion_barrier(enabled: bool):

@@ -174,10 +174,11 @@ def with_train_scenes(config: TrainConfig, n_scenes: int) -> TrainConfig:
     """``config`` training on the first ``n_scenes`` street scenes of the train split (more
     scenes, not more views of the same ones: a network that has seen each scene many times
     learns the scenes' street widths and building heights along with the lens)."""
+    from jaxcal.data.streets import split_seeds
+
     if config.data.split(":", 1)[0] != "streets":
         raise ValueError(f"scenes apply to --data streets, not {config.data!r}")
-    if int(n_scenes) < 1:
-        raise ValueError(f"scenes must be positive, got {n_scenes}")
+    split_seeds("train", int(n_scenes))  # the split's own bounds check
     options = {**dict(config.source_options), "n_scenes": int(n_scenes)}
     return dataclasses.replace(config, source_options=tuple(options.items()))
 

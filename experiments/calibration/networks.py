@@ -54,8 +54,6 @@ def load_networks(checkpoints) -> dict[str, Network]:
     paths = [str(p) for p in checkpoints or ()]
     if not paths and DEFAULT_CHECKPOINT.is_file():
         paths = [str(DEFAULT_CHECKPOINT)]
-    # The shipped model is named as in the repository, not by where it is installed.
-    shown = {str(DEFAULT_CHECKPOINT): SHIPPED_NAME}
     networks: dict[str, Network] = {}
     failures = []
     for path in paths:
@@ -73,7 +71,9 @@ def load_networks(checkpoints) -> dict[str, Network]:
                 f"two {MODEL_LABELS[model]} checkpoints given ({networks[model].checkpoint} and "
                 f"{path}): pass one per architecture"
             )
-        networks[model] = Network(model, predictor, shown.get(path, path))
+        # The shipped model is named as in the repository, not by where it is installed.
+        shown = SHIPPED_NAME if path == str(DEFAULT_CHECKPOINT) else path
+        networks[model] = Network(model, predictor, shown)
     for model, label in MODEL_LABELS.items():
         if model not in networks:
             reason = f"no {label} checkpoint given (--checkpoint PATH)"

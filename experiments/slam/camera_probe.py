@@ -158,8 +158,9 @@ def main(argv=None) -> int:
         return 1
     results = {"command": "python -m experiments.slam.camera_probe " + " ".join(argv)} | results
     results["config"] = dataclasses.asdict(config)
-    write_outputs(args.out, results, markdown_table(results))
-    print(markdown_table(results), end="")
+    table = markdown_table(results)
+    write_outputs(args.out, results, table)
+    print(table, end="")
     return 0
 
 
