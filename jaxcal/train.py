@@ -80,7 +80,7 @@ from jaxcal.configs import (
 )
 from jaxcal.data import loader
 from jaxcal.data.loader import InMemoryDataSource
-from jaxcal.synth import centred_intrinsics
+from jaxcal.synth import SynthesisRanges, centred_intrinsics
 
 PARAMETER_NAMES = ("cx", "cy", "f", "lam")
 DATA_AXIS = "data"
@@ -204,17 +204,23 @@ def create_train_state(
 # ---- the jitted computations (pure; jit-ed once in train_and_evaluate) -----------------------
 
 
+def synthesis_ranges(config: TrainConfig) -> SynthesisRanges:
+    """The camera ranges the training images are drawn from (``TrainConfig`` keeps them as
+    plain tuples so that configs stays free of jax)."""
+    return SynthesisRanges(**config.synthesis_ranges_dict())
+
+
 def synthesize_batch(key, batch: dict, config: TrainConfig, *, variants: int):
     """uint8 sources ``{"image": (B, H, W, 3), "K": (B, 3, 3)}`` -> ``(images (B variants, h, w,
     3) float32, labels {name: (B variants,)})`` in the output image's normalized convention."""
-    from jaxcal.synth import SynthesisRanges, synthesize
+    from jaxcal.synth import synthesize
 
     images, cameras = synthesize(
         key,
         batch["image"],
         batch["K"],
         config.image_hw,
-        ranges=SynthesisRanges(**config.synthesis_ranges_dict()),
+        ranges=synthesis_ranges(config),
         variants=variants,
         supersample=config.supersample,
     )
@@ -681,7 +687,7 @@ def _check_workdir(manager, workdir, config: TrainConfig, resume: bool) -> None:
 
 def _check_sources(config: TrainConfig, source, mesh: Mesh) -> None:
     """One clear error before compiling anything: device split and source field of view."""
-    from jaxcal.synth import SynthesisRanges, check_source_covers
+    from jaxcal.synth import check_source_covers
 
     if config.sources_per_step % mesh.size:
         raise ValueError(
@@ -695,7 +701,7 @@ def _check_sources(config: TrainConfig, source, mesh: Mesh) -> None:
         )
     check_source_covers(
         record["K"], record["image"].shape[:2], config.image_hw,
-        SynthesisRanges(**config.synthesis_ranges_dict()), name=repr(source),
+        synthesis_ranges(config), name=repr(source),
     )  # fmt: skip
 
 

@@ -170,6 +170,25 @@ def test_street_views_at_the_source_focal(tmp_path):
         assert np.mean(np.abs(test_set.images[index] - reference)) < 1.0
 
 
+def test_area_averaged_views_keep_the_cameras_and_labels(tmp_path):
+    """``source_render_scale`` changes the renderer's sampling only: the same cameras and labels
+    as the plain set, images warped from ``StreetsSource(..., render_scale=2)``'s view."""
+    from jaxcal.data.streets import StreetsSource
+
+    options = dict(n_scenes=1, views_per_scene=1, variants=2, out_hw=OUT_HW, source_hw=SOURCE_HW)
+    plain = data.synthetic_test_set(**options, cache_dir=str(tmp_path))
+    sharp = data.synthetic_test_set(**options, source_render_scale=2, cache_dir=str(tmp_path))
+    np.testing.assert_array_equal(sharp.labels, plain.labels)
+    assert sharp.info["source_render_scale"] == 2 and plain.info["source_render_scale"] == 1
+    view = StreetsSource(  # the set's own cached view, not a second render
+        "test", size=SOURCE_HW, n_scenes=1, views_per_scene=1, render_scale=2, cache_dir=tmp_path
+    )[0]
+    for index in range(2):
+        reference = _redistort_reference(view["image"], view["K"], sharp.labels[index], OUT_HW)
+        assert np.mean(np.abs(sharp.images[index] - reference)) < 1.0
+    assert np.mean(np.abs(sharp.images.astype(float) - plain.images)) > 1.0  # another rendering
+
+
 def test_kitti_ground_truth_is_the_division_model_of_the_calibration_file(kitti_root):
     test_set = data.kitti_test_set(kitti_root, every=1)
     calib = kitti.read_calib_file(kitti_root / "2011_10_03" / "calib_cam_to_cam.txt")
@@ -256,6 +275,10 @@ def test_command_line_errors_are_one_line(tmp_path, capsys):
     code = calibration.main(["--source-focal", "0", "--out", str(tmp_path)])
     assert code == 1
     assert capsys.readouterr().err.strip() == "error: source_focal must be positive, got 0.0"
+    code = calibration.main(["--source-render-scale", "0", "--out", str(tmp_path)])
+    assert code == 1
+    expected = "error: source_render_scale must be a positive integer, got 0"
+    assert capsys.readouterr().err.strip() == expected
 
 
 def test_sharpness_errors_measure_a_known_bias():

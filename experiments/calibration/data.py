@@ -63,6 +63,7 @@ def synthetic_test_set(
     out_hw: tuple[int, int],
     source_hw: tuple[int, int],
     source_focal: float | None = None,
+    source_render_scale: int = 1,
     focal_range: tuple[float, float] | None = None,
     seed: int = 0,
     cache_dir: str | None = None,
@@ -73,7 +74,9 @@ def synthetic_test_set(
     """``n_scenes x views_per_scene`` test-split views, ``variants`` random cameras each.
 
     ``source_focal`` renders the street views with that normalized focal length (a wider lens
-    than the default KITTI-like one, as the ``cpu`` training preset does). ``source`` (a data
+    than the default KITTI-like one, as the ``cpu`` training preset does); ``source_render_scale``
+    renders them that much larger and area-averages down (as ``--source-render-scale`` does for
+    training: the same views, cameras and labels, with many rays a pixel). ``source`` (a data
     source of ``{"image", "K"}`` records) replaces the streets source; the cameras come from
     ``jax.random.key(seed)``, one fold per batch of sources, ``f`` from ``focal_range`` (the
     paper's by default) and the rest from the paper's ranges; ``supersample`` goes to
@@ -90,6 +93,8 @@ def synthetic_test_set(
 
         spec = "streets" if cache_dir is None else f"streets:{cache_dir}"
         options = {} if source_focal is None else {"K": centred_intrinsics(source_hw, source_focal)}
+        if source_render_scale != 1:  # absent at 1: the pools cached before it keep their keys
+            options["render_scale"] = source_render_scale
         source = make_source(
             spec,
             split="test",
@@ -129,6 +134,7 @@ def synthetic_test_set(
         "variants": variants,
         "out_hw": list(out_hw),
         "source_focal": source_focal,
+        "source_render_scale": source_render_scale,
         "focal_range": None if focal_range is None else list(focal_range),
         "seed": seed,
         "supersample": supersample,

@@ -32,6 +32,7 @@ class CalibrationConfig:
     out_hw: tuple[int, int] = (320, 960)  # the synthesized images (the paper's network input)
     source_hw: tuple[int, int] = (375, 1242)  # the rendered test views they are made from
     source_focal: float | None = None  # their focal length (None: KITTI-like, 0.58)
+    source_render_scale: int = 1  # rendered this much larger, area-averaged down
     focal_range: tuple[float, float] | None = None  # the cameras' f (None: the paper's range)
     seed: int = 0
     methods: tuple[str, ...] = methods.METHODS
@@ -66,6 +67,10 @@ def check_config(config: CalibrationConfig) -> CalibrationConfig:
         raise ValueError(f"methods must be some of {list(methods.METHODS)}, got {config.methods}")
     if config.source_focal is not None and not config.source_focal > 0:
         raise ValueError(f"source_focal must be positive, got {config.source_focal}")
+    if not (isinstance(config.source_render_scale, int) and config.source_render_scale >= 1):
+        raise ValueError(
+            f"source_render_scale must be a positive integer, got {config.source_render_scale!r}"
+        )
     if config.focal_range is not None and not 0 < config.focal_range[0] < config.focal_range[1]:
         raise ValueError(f"focal_range must be 0 < low < high, got {config.focal_range}")
     if not config.synthetic and not config.kitti:
@@ -146,6 +151,7 @@ def run(config: CalibrationConfig, out: Path, argv: list[str], *, synthetic_sour
             out_hw=config.out_hw,
             source_hw=config.source_hw,
             source_focal=config.source_focal,
+            source_render_scale=config.source_render_scale,
             focal_range=config.focal_range,
             seed=config.seed,
             cache_dir=config.cache_dir or str(streets_cache_dir()),
@@ -208,6 +214,10 @@ def parse_args(argv):
         help="their normalized focal length (KITTI-like 0.58); 0.35 is the cpu preset's",
     )  # fmt: skip
     parser.add_argument(
+        "--source-render-scale", type=int, default=None, metavar="S",
+        help="render the test views S times larger and area-average down (1)",
+    )  # fmt: skip
+    parser.add_argument(
         "--focal-range", type=float, nargs=2, default=None, metavar=("LOW", "HIGH"),
         help="draw the test cameras' f from [LOW, HIGH] (the paper's 0.6 1.8)",
     )  # fmt: skip
@@ -231,6 +241,7 @@ def config_from_args(args) -> CalibrationConfig:
         "seed": args.seed,
         "source_hw": None if args.source_hw is None else tuple(args.source_hw),
         "source_focal": args.source_focal,
+        "source_render_scale": args.source_render_scale,
         "focal_range": None if args.focal_range is None else tuple(args.focal_range),
         "methods": None if args.methods is None else tuple(args.methods),
         "cache_dir": args.cache,
