@@ -54,6 +54,9 @@ class TrainConfig:
     # Warp at this multiple of image_hw and box-filter down (jaxcal.synth.synthesize): training
     # images antialiased as the predictor's area resize makes every input (1: the paper's warp).
     supersample: int = 1
+    # Mirror this fraction of the training images left-right, cx following (jaxcal.synth.
+    # random_mirror; the paper: none). Validation images are never mirrored.
+    mirror: float = 0.0
     distortion_target: str = "lam"  # lam | lam_image: what the distortion head regresses (models)
     data: str = "streets"  # streets | kitti:DIR | folder:DIR
     source_records: int | None = None  # use only the first N training sources (None: all)
@@ -138,6 +141,8 @@ class TrainConfig:
             )
         if not 1 <= self.supersample <= 8:
             raise ValueError(f"supersample must be an integer in [1, 8], got {self.supersample}")
+        if not 0.0 <= self.mirror <= 1.0:
+            raise ValueError(f"mirror must be a probability in [0, 1], got {self.mirror}")
         for label, ranges in (("ranges", self.ranges), ("synthesis_ranges", self.synthesis_ranges)):
             _check_ranges(label, ranges)
         if self.width < 1 or self.val_images < 1:

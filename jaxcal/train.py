@@ -4,6 +4,7 @@ What one step does (all inside one ``jax.jit``, the state donated):
 
     key = fold_in(run_key, step)
     images, cameras = jaxcal.synthesize(key, uint8 sources, K, out_hw, variants=...)  # on device
+    images, cameras = mirror (--mirror P) and photometric augmentation (--augment)
     predictions = model(images, train=True)        # DeepSup or MultiTask (jaxcal.models)
     loss = sum over (cx, cy, f, lam[, lam_image]) of mean |prediction - label| / range width
     Adam update (optax)
@@ -80,7 +81,7 @@ from jaxcal.configs import (
 )
 from jaxcal.data import loader
 from jaxcal.data.loader import InMemoryDataSource
-from jaxcal.synth import SynthesisRanges, centred_intrinsics
+from jaxcal.synth import SynthesisRanges, centred_intrinsics, random_mirror
 
 PARAMETER_NAMES = ("cx", "cy", "f", "lam")
 DATA_AXIS = "data"
@@ -244,12 +245,22 @@ def l1_losses(predictions: dict, labels: dict, config: TrainConfig) -> dict:
     return losses
 
 
-def train_step(state: TrainState, batch: dict, *, graphdef, tx, config: TrainConfig):
-    """One optimization step -> ``(new state, metrics {"loss", "l1_cx", ...} scalars)``."""
-    step_key = jax.random.fold_in(state.key, state.step)
+def training_images(step_key, batch: dict, config: TrainConfig):
+    """A step's training images and labels: the synthesis, the random mirror, the photometric
+    augmentation (validation images get the synthesis only)."""
     images, labels = synthesize_batch(step_key, batch, config, variants=config.variants)
+    if config.mirror:
+        mirror_key = jax.random.fold_in(step_key, 2)
+        images, cx = random_mirror(mirror_key, images, labels["cx"], config.mirror)
+        labels = {**labels, "cx": cx}
     if config.augment.enabled:
         images = augment(jax.random.fold_in(step_key, 1), images, config=config.augment)
+    return images, labels
+
+
+def train_step(state: TrainState, batch: dict, *, graphdef, tx, config: TrainConfig):
+    """One optimization step -> ``(new state, metrics {"loss", "l1_cx", ...} scalars)``."""
+    images, labels = training_images(jax.random.fold_in(state.key, state.step), batch, config)
 
     def loss_fn(params):
         model = nnx.merge(graphdef, params, state.model["batch_stats"])
@@ -912,6 +923,12 @@ def parse_args(argv=None) -> argparse.Namespace:
     )
     parser.add_argument(
         "--supersample", type=int, help="warp at this multiple of the input size, box-filter down"
+    )
+    parser.add_argument(
+        "--mirror",
+        type=float,
+        metavar="P",
+        help="mirror this fraction of the training images left-right (cx follows)",
     )
     parser.add_argument(
         "--focal-range",

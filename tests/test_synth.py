@@ -17,6 +17,7 @@ from jaxcal.synth import (
     SynthesisRanges,
     kitti_intrinsics,
     min_feasible_focal,
+    random_mirror,
     reachable_fraction,
     required_source_extent,
     sample_cameras,
@@ -153,6 +154,54 @@ def test_labels_agree_with_where_a_source_point_lands(supersample):
         centroid = np.array([(ox * weights).sum(), (oy * weights).sum()]) / weights.sum()
         np.testing.assert_allclose(centroid, expected, atol=0.5)
     assert checked >= 5
+
+
+def _dot_source(point):
+    y, x = np.mgrid[0 : SRC_HW[0], 0 : SRC_HW[1]]
+    dot = np.exp(-((x - point[0]) ** 2 + (y - point[1]) ** 2) / (2 * 1.5**2))
+    return np.repeat(dot[None, ..., None], 3, axis=-1).astype(np.float32)
+
+
+def test_a_mirrored_image_is_the_mirrored_scene_through_its_mirrored_label():
+    # The source dot's ray, mirrored (x -> -x on the normalized plane), must land where the
+    # mirrored image shows the dot, through the label random_mirror gives it.
+    point = np.array([131.0, 39.0])
+    out, cameras = synthesize_jit(
+        jax.random.key(9), _dot_source(point), K_SMALL, OUT_HW, variants=6
+    )
+    mirrored, cx = random_mirror(jax.random.key(0), out, cameras.cx, 1.0)
+    np.testing.assert_array_equal(mirrored, np.asarray(out)[:, :, ::-1])
+    s_u = (point - K_SMALL[:2, 2]) / K_SMALL[0, 0] * np.array([-1.0, 1.0])
+    checked = 0
+    for i in range(6):
+        camera = Camera(
+            float(cameras.f[i]), float(cx[i]), float(cameras.cy[i]), float(cameras.lam[i])
+        )
+        s_d, _ = distort(jnp.asarray(s_u, jnp.float32), camera.lam)
+        expected = np.asarray(camera.normalized_to_pixel(s_d, OUT_HW))
+        if not ((expected >= 4).all() and (expected <= np.array(OUT_HW[::-1]) - 5).all()):
+            continue
+        checked += 1
+        weights = np.asarray(mirrored[i, ..., 0])
+        weights = np.where(weights > 0.2 * weights.max(), weights, 0.0)
+        oy, ox = np.mgrid[0 : OUT_HW[0], 0 : OUT_HW[1]]
+        centroid = np.array([(ox * weights).sum(), (oy * weights).sum()]) / weights.sum()
+        np.testing.assert_allclose(centroid, expected, atol=0.5)  # 1 - cx would be 1 px off
+    assert checked >= 4
+
+
+def test_random_mirror_flips_a_fraction_and_leaves_the_rest():
+    images = jax.random.uniform(jax.random.key(1), (64, 4, 8, 3))
+    cx = jax.random.uniform(jax.random.key(2), (64,), minval=0.45, maxval=0.55)
+    same, same_cx = random_mirror(jax.random.key(3), images, cx, 0.0)
+    np.testing.assert_array_equal(same, images)
+    np.testing.assert_array_equal(same_cx, cx)
+    out, out_cx = random_mirror(jax.random.key(3), images, cx, 0.5)
+    flipped = np.asarray(out_cx != cx)
+    assert 16 < flipped.sum() < 48
+    np.testing.assert_array_equal(np.asarray(out)[flipped], np.asarray(images)[flipped][:, :, ::-1])
+    np.testing.assert_array_equal(np.asarray(out)[~flipped], np.asarray(images)[~flipped])
+    np.testing.assert_allclose(np.asarray(out_cx)[flipped], 7 / 8 - np.asarray(cx)[flipped])
 
 
 def test_supersampled_synthesis_is_the_area_resize_of_the_larger_warp():

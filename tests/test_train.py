@@ -415,6 +415,30 @@ def test_supersampled_training_images_are_the_box_filtered_warp():
         dataclasses.replace(CONFIG, supersample=0).validate()
 
 
+def test_mirrored_training_images_carry_their_mirrored_principal_point():
+    source = TextureSource(2)
+    batch = {
+        "image": np.stack([source[i]["image"] for i in range(2)]),
+        "K": np.stack([source.K] * 2),
+    }
+    plain = dataclasses.replace(CONFIG, augment=AugmentConfig.none())
+    key = jax.random.key(4)
+    images, labels = train.training_images(key, batch, plain)
+    synthesized, synthesized_labels = train.synthesize_batch(key, batch, plain, variants=2)
+    np.testing.assert_array_equal(images, synthesized)
+    mirrored, mirrored_labels = train.training_images(
+        key, batch, dataclasses.replace(plain, mirror=1.0)
+    )
+    width = CONFIG.image_hw[1]
+    np.testing.assert_array_equal(mirrored, np.asarray(images)[:, :, ::-1])
+    np.testing.assert_allclose(mirrored_labels["cx"], (width - 1) / width - labels["cx"], atol=1e-7)
+    for name in ("f", "cy", "lam"):
+        np.testing.assert_array_equal(mirrored_labels[name], labels[name])
+    with pytest.raises(ValueError, match="mirror must be a probability"):
+        dataclasses.replace(CONFIG, mirror=1.5).validate()
+    assert train.parse_args(["--mirror", "0.5"]).mirror == 0.5
+
+
 def test_workdir_may_be_a_symlink_to_a_folder_not_made_yet(tmp_path):
     link = tmp_path / "runs" / "link"
     link.parent.mkdir()
