@@ -110,11 +110,30 @@ def network_input(images: jnp.ndarray, net_hw: tuple[int, int]) -> jnp.ndarray:
     return resize_images(crop.astype(jnp.float32), net_hw)
 
 
-def predict_cameras(graphdef, state, images: jnp.ndarray, net_hw: tuple[int, int]) -> Camera:
+def mirror_averaged(model, x: jnp.ndarray) -> dict:
+    """The network's outputs on ``x (B, h, w, 3)`` averaged with its outputs on the mirrored
+    images, the mirror's ``cx`` mapped back (``cx_px -> w - 1 - cx_px``; ``f``, ``cy``, ``lam``
+    are mirror-invariant, jaxcal.synth.random_mirror): a prediction that mirroring the input
+    mirrors exactly, and the mean of two looks at each image."""
+    both = model(jnp.concatenate([x, x[:, :, ::-1]]), train=False)
+    n, width = x.shape[0], x.shape[2]
+    mirrored_back = {
+        **both,
+        "cx": jnp.concatenate([both["cx"][:n], (width - 1) / width - both["cx"][n:]]),
+    }
+    return {name: 0.5 * (value[:n] + value[n:]) for name, value in mirrored_back.items()}
+
+
+def predict_cameras(
+    graphdef, state, images: jnp.ndarray, net_hw: tuple[int, int], *, mirror: bool = False
+) -> Camera:
     """The network's calibration of ``images (B, H, W, 3)``, in the images' own normalized
-    convention: a :class:`Camera` with ``(B,)`` fields. Pure; jit it with ``net_hw`` static."""
+    convention: a :class:`Camera` with ``(B,)`` fields. ``mirror`` averages it with the
+    mirrored images' (:func:`mirror_averaged`). Pure; jit it with ``net_hw``, ``mirror``
+    static."""
     model = nnx.merge(graphdef, state)
-    outputs = model(network_input(images, net_hw), train=False)
+    x = network_input(images, net_hw)
+    outputs = mirror_averaged(model, x) if mirror else model(x, train=False)
     at_network = Camera(*(outputs[name].astype(jnp.float32) for name in PARAMETER_NAMES))
     return at_network.from_network(images.shape[1:3], net_hw)
 
@@ -127,10 +146,12 @@ class Predictor:
       checkpoint: where it was loaded from (a string).
       net_hw: the network input size ``(h, w)``.
       traces: how many times the prediction has been traced (one per new input shape).
+      mirror: whether each prediction is averaged with the mirrored image's.
     """
 
-    def __init__(self, model: nnx.Module, config: dict, checkpoint: str):
+    def __init__(self, model: nnx.Module, config: dict, checkpoint: str, *, mirror: bool = False):
         self.config = config
+        self.mirror = bool(mirror)
         self.checkpoint = checkpoint
         self.net_hw = tuple(int(v) for v in config["image_hw"])
         self._graphdef, self._state = nnx.split(model)
@@ -139,7 +160,7 @@ class Predictor:
 
     def _traced_predict(self, state, images):
         self.traces += 1  # runs only while tracing: counts compilations
-        return predict_cameras(self._graphdef, state, images, self.net_hw)
+        return predict_cameras(self._graphdef, state, images, self.net_hw, mirror=self.mirror)
 
     def check_images(self, images, name: str = "images"):
         """``images`` as a ``(B, H, W, 3)`` uint8 or float32 array; ``ValueError`` otherwise."""
@@ -165,9 +186,10 @@ class Predictor:
         return self._predict(self._state, self.check_images(images))
 
 
-def load_predictor(checkpoint=None) -> Predictor:
+def load_predictor(checkpoint=None, *, mirror: bool = False) -> Predictor:
     """A :class:`Predictor` from a training workdir, an orbax checkpoint or an exported
-    ``.safetensors`` model; ``None`` loads the model shipped in the package."""
+    ``.safetensors`` model; ``None`` loads the model shipped in the package. ``mirror``: average
+    each prediction with the mirrored image's (:func:`mirror_averaged`)."""
     from jaxcal.checkpoints import load_model_for_inference
 
     if checkpoint is None:
@@ -179,7 +201,7 @@ def load_predictor(checkpoint=None) -> Predictor:
             )
         checkpoint = DEFAULT_CHECKPOINT
     model, config = load_model_for_inference(checkpoint)
-    return Predictor(model, config, str(checkpoint))
+    return Predictor(model, config, str(checkpoint), mirror=mirror)
 
 
 # ---- sequences ---------------------------------------------------------------------------

@@ -141,6 +141,27 @@ def test_batch_equals_single_images_and_float_equals_uint8(predictor):
     np.testing.assert_allclose(_fields(as_float), _fields(batch), rtol=1e-5, atol=1e-6)
 
 
+def test_mirror_averaged_prediction_mirrors_with_the_image():
+    """Mirroring the image mirrors the averaged prediction exactly (``cx -> (W - 1) / W - cx``,
+    the rest unchanged), which the plain random network does not; and it is the mean of the
+    plain predictions on the image and on its mirror."""
+    model, config = tiny_model()
+    plain = inference.Predictor(model, config, "tiny")
+    averaged = inference.Predictor(model, config, "tiny", mirror=True)
+    hw = (2 * NET_HW[0], 2 * NET_HW[1])  # the network's aspect: the centre crop is the image
+    image = _image(hw, seed=7)
+    mirrored = np.ascontiguousarray(image[:, ::-1])
+    on_image, on_mirror = averaged(image), averaged(mirrored)
+    width = hw[1]
+    np.testing.assert_allclose(on_mirror.cx, (width - 1) / width - on_image.cx, atol=1e-6)
+    for name in ("f", "cy", "lam"):
+        np.testing.assert_allclose(getattr(on_mirror, name), getattr(on_image, name), rtol=1e-5)
+    assert abs(float(plain(mirrored).f[0]) - float(plain(image).f[0])) > 1e-4
+    mean_cx = 0.5 * (plain(image).cx + (width - 1) / width - plain(mirrored).cx)
+    np.testing.assert_allclose(on_image.cx, mean_cx, atol=1e-6)
+    np.testing.assert_allclose(on_image.f, 0.5 * (plain(image).f + plain(mirrored).f), rtol=1e-5)
+
+
 def test_one_compilation_per_input_shape():
     model, config = tiny_model()
     predictor = inference.Predictor(model, config, "tiny")
