@@ -221,6 +221,14 @@ def test_missing_and_unreadable_checkpoints_are_unavailable_rows(loaded, checkpo
         networks.load_networks([checkpoint, checkpoint])
 
 
+def test_mirror_flag_loads_mirror_averaging_networks(checkpoint):
+    config = calibration.config_from_args(calibration.parse_args(["--mirror"]))
+    assert config.mirror is True
+    assert calibration.config_from_args(calibration.parse_args([])).mirror is False
+    mirrored = networks.load_networks([checkpoint], mirror=True)["deepsup"]
+    assert mirrored.predictor.mirror and mirrored.describe()["mirror"] is True
+
+
 def test_predictions_pad_the_last_batch_and_keep_the_order(loaded):
     predictor = loaded["deepsup"].predictor
     images = np.stack([cv2.resize(i, OUT_HW[::-1]) for i in LineSource(3).images])

@@ -41,14 +41,16 @@ class Network:
             "checkpoint": self.checkpoint,
             "preset": config.get("preset"),
             "image_hw": list(config.get("image_hw", [])),
+            "mirror": self.predictor.mirror,
         }
 
 
 SHIPPED_NAME = "jaxcal/assets/model.safetensors"
 
 
-def load_networks(checkpoints) -> dict[str, Network]:
-    """``{"deepsup": Network, "multitask": Network}`` from the given checkpoint paths."""
+def load_networks(checkpoints, *, mirror: bool = False) -> dict[str, Network]:
+    """``{"deepsup": Network, "multitask": Network}`` from the given checkpoint paths;
+    ``mirror`` averages each prediction with the mirrored image's (``jaxcal.load_predictor``)."""
     from jaxcal.inference import DEFAULT_CHECKPOINT, load_predictor
 
     paths = [str(p) for p in checkpoints or ()]
@@ -58,7 +60,7 @@ def load_networks(checkpoints) -> dict[str, Network]:
     failures = []
     for path in paths:
         try:
-            predictor = load_predictor(path)
+            predictor = load_predictor(path, mirror=mirror)
         except ValueError as error:  # CheckpointError is a ValueError
             failures.append(f"{path}: {error}")
             continue

@@ -37,6 +37,7 @@ class CalibrationConfig:
     seed: int = 0
     methods: tuple[str, ...] = methods.METHODS
     checkpoints: tuple[str, ...] = ()
+    mirror: bool = False  # average each network prediction with the mirrored image's
     cache_dir: str | None = None  # streets pool (None: the training cache, $JAXCAL_CACHE/streets)
     synthetic: bool = True
     kitti: str | None = None
@@ -140,7 +141,7 @@ def run(config: CalibrationConfig, out: Path, argv: list[str], *, synthetic_sour
 
     config = check_config(config)
     started, load = time.perf_counter(), os.getloadavg()
-    networks = load_networks(config.checkpoints)
+    networks = load_networks(config.checkpoints, mirror=config.mirror)
     test_sets, timings = {}, {}
     if config.synthetic:
         t0 = time.perf_counter()
@@ -222,6 +223,10 @@ def parse_args(argv):
         help="draw the test cameras' f from [LOW, HIGH] (the paper's 0.6 1.8)",
     )  # fmt: skip
     parser.add_argument("--methods", nargs="+", default=None, choices=methods.METHODS)
+    parser.add_argument(
+        "--mirror", action="store_true", default=None,
+        help="average each network prediction with the mirrored image's",
+    )  # fmt: skip
     parser.add_argument("--cache", default=None, metavar="DIR", help="streets pool cache")
     return parser.parse_args(argv)
 
@@ -245,6 +250,7 @@ def config_from_args(args) -> CalibrationConfig:
         "focal_range": None if args.focal_range is None else tuple(args.focal_range),
         "methods": None if args.methods is None else tuple(args.methods),
         "cache_dir": args.cache,
+        "mirror": args.mirror,
     }
     return dataclasses.replace(config, **{k: v for k, v in updates.items() if v is not None})
 
