@@ -204,7 +204,7 @@ def first_prediction_in_fresh_process(checkpoint: Path, cache: Path | None = Non
         "import numpy as np, jax, jaxcal\n"
         f"{cache_setup}"
         "t1 = time.perf_counter()\n"
-        f"predictor = jaxcal.load_predictor({str(checkpoint)!r})\n"
+        f"predictor = jaxcal.load_predictor({str(checkpoint)!r}, mirror=False)\n"
         f"camera = predictor(np.zeros({KITTI_HW + (3,)}, np.uint8))\n"
         "jax.block_until_ready(camera.f)\n"
         "t2 = time.perf_counter()\n"
@@ -286,7 +286,7 @@ def main(argv=None) -> None:
         first_prediction_in_fresh_process(checkpoint, cache)  # fills the cache
         cached = first_prediction_in_fresh_process(checkpoint, cache)
         start = time.perf_counter()
-        predictor = inference.load_predictor(checkpoint)
+        predictor = inference.load_predictor(checkpoint, mirror=False)  # the network alone
         load_s = time.perf_counter() - start
     _, state = checkpoints.split_model(model)
     torch_model = torch_deepsup(jax.device_get(state), config)

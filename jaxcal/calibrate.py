@@ -411,6 +411,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--method", choices=METHODS, default="network")
     parser.add_argument(
+        "--no-mirror",
+        dest="mirror",
+        action="store_false",
+        help="the network alone (default: each estimate averaged with the mirrored image's)",
+    )
+    parser.add_argument(
         "--focal",
         type=float,
         help="focal length f_px / W for --method lines (lines give lam only in units of f)",
@@ -627,7 +633,7 @@ def run(args) -> int:
     if args.method == "network":
         from jaxcal.inference import load_predictor
 
-        predictor = load_predictor(args.checkpoint)
+        predictor = load_predictor(args.checkpoint, mirror=args.mirror)
     checkpoint = predictor.checkpoint if predictor is not None else None
     total = _expected_frames(sources, args.every, args.max_frames)
     show_progress = not args.quiet and total > 1

@@ -186,10 +186,12 @@ class Predictor:
         return self._predict(self._state, self.check_images(images))
 
 
-def load_predictor(checkpoint=None, *, mirror: bool = False) -> Predictor:
+def load_predictor(checkpoint=None, *, mirror: bool = True) -> Predictor:
     """A :class:`Predictor` from a training workdir, an orbax checkpoint or an exported
-    ``.safetensors`` model; ``None`` loads the model shipped in the package. ``mirror``: average
-    each prediction with the mirrored image's (:func:`mirror_averaged`)."""
+    ``.safetensors`` model; ``None`` loads the model shipped in the package. ``mirror`` (default):
+    average each prediction with the mirrored image's (:func:`mirror_averaged`; lower errors on
+    every held-out set, experiments/calibration/README.md) at twice the network's work;
+    ``False``: the network alone."""
     from jaxcal.checkpoints import load_model_for_inference
 
     if checkpoint is None:

@@ -116,6 +116,27 @@ def test_images_to_json_yaml_and_undistortion_round_trip(tmp_path, capsys, check
         assert _interior_difference(original, image, valid) < 2.0
 
 
+def test_estimates_are_mirror_averaged_unless_no_mirror(tmp_path, capsys, checkpoint):
+    from jaxcal.inference import load_predictor
+
+    image = _smooth_image(HW, 3)
+    _write_png(tmp_path / "a.png", image)
+    for flags, mirror in (((), True), (("--no-mirror",), False)):
+        out_json = tmp_path / f"mirror-{mirror}.json"
+        code, _, err = _run(
+            capsys, tmp_path / "a.png", "--checkpoint", checkpoint, "--json", out_json, "--quiet",
+            *flags,
+        )  # fmt: skip
+        assert code == 0, err
+        record = export.read_json(out_json)["images"][0]
+        expected = load_predictor(checkpoint, mirror=mirror)(image)
+        for name in ("f", "cx", "cy", "lam"):
+            assert record[name] == pytest.approx(float(getattr(expected, name)[0]), rel=1e-5)
+    plain = export.read_json(tmp_path / "mirror-False.json")["images"][0]
+    averaged = export.read_json(tmp_path / "mirror-True.json")["images"][0]
+    assert plain["f"] != averaged["f"]
+
+
 def test_video_is_a_sequence_with_colmap_export_and_alpha(tmp_path, capsys, checkpoint):
     # Smoother than the PNG test's images: MJPG's blocks and chroma subsampling add detail that
     # two resamplings blur away.

@@ -197,7 +197,8 @@ def test_missing_shipped_model_says_how_to_get_one(monkeypatch, tmp_path):
 
 def test_load_predictor_reads_an_exported_model(tmp_path, predictor):
     path = write_tiny_checkpoint(tmp_path / "tiny.safetensors")
-    loaded = inference.load_predictor(path)
+    loaded = inference.load_predictor(path, mirror=False)
+    assert inference.load_predictor(path).mirror  # mirror-averaged by default
     image = _image((100, 240), seed=7)
     assert loaded.net_hw == NET_HW and loaded.checkpoint == str(path)
     np.testing.assert_allclose(_fields(loaded(image)), _fields(predictor(image)), rtol=1e-6)

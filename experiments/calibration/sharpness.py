@@ -88,7 +88,7 @@ def run(checkpoint: str | None, count: int) -> dict:
     from experiments.calibration.data import synthetic_test_set
     from jaxcal.inference import load_predictor
 
-    predictor = load_predictor(checkpoint)
+    predictor = load_predictor(checkpoint, mirror=False)
     val = _records("val", None, count)
     test = _records("test", (640, 1660), count)
     rows = {

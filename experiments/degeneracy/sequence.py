@@ -222,7 +222,7 @@ def network_lams(frames: np.ndarray, checkpoint: str | None, *, batch: int = 8):
     try:
         import jaxcal
 
-        predictor = jaxcal.load_predictor(checkpoint)
+        predictor = jaxcal.load_predictor(checkpoint, mirror=False)
     except (ImportError, AttributeError, FileNotFoundError, OSError, ValueError) as error:
         where = checkpoint or "the shipped checkpoint"
         # Results are shared files: no absolute paths of this machine in them.
