@@ -234,8 +234,8 @@ PRESETS = {
     #   the shipped model went on with --init jaxcal:RUN --epochs 25 (another 500K images);
     # - photometric augmentation (jaxcal.augment defaults) for the step from rendered to real.
     # What it reaches (jaxcal/assets/MODEL_CARD.md; the shipped model went on to sharp sources and
-    # then --scenes 4000): absolute lam error 0.10-0.14 (a constant guess: 0.25), f median
-    # relative error 0.09-0.12; the principal point is not learnt.
+    # then --scenes 4000 and 8000 with --mirror 0.5): absolute lam error 0.09-0.13 (a constant
+    # guess: 0.25), f median relative error 0.08-0.13; the principal point is not learnt.
     "cpu": TrainConfig(
         preset="cpu",
         width=16,

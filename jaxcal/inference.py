@@ -189,8 +189,9 @@ class Predictor:
 def load_predictor(checkpoint=None, *, mirror: bool = True) -> Predictor:
     """A :class:`Predictor` from a training workdir, an orbax checkpoint or an exported
     ``.safetensors`` model; ``None`` loads the model shipped in the package. ``mirror`` (default):
-    average each prediction with the mirrored image's (:func:`mirror_averaged`; lower errors on
-    every held-out set, experiments/calibration/README.md) at twice the network's work;
+    average each prediction with the mirrored image's (:func:`mirror_averaged`; lower `lam` and
+    `f` errors for the shipped model, experiments/calibration/README.md) at twice the network's
+    work;
     ``False``: the network alone."""
     from jaxcal.checkpoints import load_model_for_inference
 
