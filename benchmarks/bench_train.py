@@ -70,7 +70,10 @@ options. Neither reaches 1.0x. After the switch (``--variants jaxcal jaxcal-defa
 the same flags): train 6.96 against 6.45 img/s (0.84x against 0.77x PyTorch's 8.32), inference
 26.3 against 29.1 (0.73x against 0.81x PyTorch's 36.1): on inference the fourth run went the
 other way (-10 %), so the scheduler's inference gain is within the machine's drift; on training
-it led three runs of four.
+it led three runs of four. At the paper's input (``--sizes 320x960 --rounds 3 --steps 2
+--variants jaxcal jaxcal-default-scheduler``, batch 4, idle cores): train 1.274 against 1.273
+img/s (0.77x PyTorch's 1.65 both), inference 5.03 against 5.06 (0.87x against 0.88x PyTorch's
+5.76): at 320x960 the scheduler changes nothing.
 """
 
 from __future__ import annotations
