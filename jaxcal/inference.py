@@ -146,12 +146,11 @@ class Predictor:
       checkpoint: where it was loaded from (a string).
       net_hw: the network input size ``(h, w)``.
       traces: how many times the prediction has been traced (one per new input shape).
-      mirror: whether each prediction is averaged with the mirrored image's.
     """
 
     def __init__(self, model: nnx.Module, config: dict, checkpoint: str, *, mirror: bool = False):
         self.config = config
-        self.mirror = bool(mirror)
+        self._mirror = bool(mirror)
         self.checkpoint = checkpoint
         self.net_hw = tuple(int(v) for v in config["image_hw"])
         self._graphdef, self._state = nnx.split(model)
@@ -160,7 +159,13 @@ class Predictor:
 
     def _traced_predict(self, state, images):
         self.traces += 1  # runs only while tracing: counts compilations
-        return predict_cameras(self._graphdef, state, images, self.net_hw, mirror=self.mirror)
+        return predict_cameras(self._graphdef, state, images, self.net_hw, mirror=self._mirror)
+
+    @property
+    def mirror(self) -> bool:
+        """Whether each prediction is averaged with the mirrored image's (fixed at construction:
+        the compiled function holds it)."""
+        return self._mirror
 
     def check_images(self, images, name: str = "images"):
         """``images`` as a ``(B, H, W, 3)`` uint8 or float32 array; ``ValueError`` otherwise."""
