@@ -264,6 +264,13 @@ def _invert_radial_polynomial(r_d, coefficients, r_start, iterations: int = 30):
     return r
 
 
+def mirrored_cx(cx, width: int):
+    """``cx`` (``cx_px / width``) of the image mirrored left-right: ``cx_px -> width - 1 -
+    cx_px`` (pixel centres at integers). ``f``, ``cy`` and ``lam`` do not change under the
+    mirror: the division model is radial and the pixels square."""
+    return (width - 1) / width - cx
+
+
 def aspect_crop_box(hw: tuple[int, int], target_hw: tuple[int, int]):
     """The centred window of ``hw`` with ``target_hw``'s aspect ratio.
 

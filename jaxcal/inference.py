@@ -25,7 +25,7 @@ import numpy as np
 from flax import nnx
 
 from jaxcal import compilation
-from jaxcal.camera import PARAMETER_NAMES, Camera, aspect_crop_box
+from jaxcal.camera import PARAMETER_NAMES, Camera, aspect_crop_box, mirrored_cx
 
 DEFAULT_CHECKPOINT = pathlib.Path(__file__).resolve().parent / "assets" / "model.safetensors"
 # A crop smaller than this on its shorter side holds too little image to calibrate.
@@ -112,16 +112,16 @@ def network_input(images: jnp.ndarray, net_hw: tuple[int, int]) -> jnp.ndarray:
 
 def mirror_averaged(model, x: jnp.ndarray) -> dict:
     """The network's outputs on ``x (B, h, w, 3)`` averaged with its outputs on the mirrored
-    images, the mirror's ``cx`` mapped back (``cx_px -> w - 1 - cx_px``; ``f``, ``cy``, ``lam``
-    are mirror-invariant, jaxcal.synth.random_mirror): a prediction that mirroring the input
-    mirrors exactly, and the mean of two looks at each image."""
+    images, the mirror's ``cx`` mapped back (:func:`jaxcal.camera.mirrored_cx`; ``f``, ``cy``,
+    ``lam`` are mirror-invariant): a prediction that mirroring the input mirrors exactly, and
+    the mean of two looks at each image."""
+    n = x.shape[0]
     both = model(jnp.concatenate([x, x[:, :, ::-1]]), train=False)
-    n, width = x.shape[0], x.shape[2]
-    mirrored_back = {
-        **both,
-        "cx": jnp.concatenate([both["cx"][:n], (width - 1) / width - both["cx"][n:]]),
+    on_mirror = {
+        **{k: v[n:] for k, v in both.items()},
+        "cx": mirrored_cx(both["cx"][n:], x.shape[2]),
     }
-    return {name: 0.5 * (value[:n] + value[n:]) for name, value in mirrored_back.items()}
+    return {name: 0.5 * (both[name][:n] + on_mirror[name]) for name in both}
 
 
 def predict_cameras(
@@ -193,11 +193,10 @@ class Predictor:
 
 def load_predictor(checkpoint=None, *, mirror: bool = True) -> Predictor:
     """A :class:`Predictor` from a training workdir, an orbax checkpoint or an exported
-    ``.safetensors`` model; ``None`` loads the model shipped in the package. ``mirror`` (default):
-    average each prediction with the mirrored image's (:func:`mirror_averaged`; lower `lam` and
-    `f` errors for the shipped model, experiments/calibration/README.md) at twice the network's
-    work;
-    ``False``: the network alone."""
+    ``.safetensors`` model; ``None`` loads the model shipped in the package. ``mirror`` (default)
+    averages each prediction with the mirrored image's (:func:`mirror_averaged`: lower ``lam``
+    and ``f`` errors for the shipped model, experiments/calibration/README.md) at twice the
+    network's work; ``False`` gives the network alone."""
     from jaxcal.checkpoints import load_model_for_inference
 
     if checkpoint is None:

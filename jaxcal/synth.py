@@ -28,7 +28,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxcal.camera import Camera
+from jaxcal.camera import Camera, mirrored_cx
 from jaxcal.warp import (
     _is_concrete,
     check_hw,
@@ -239,16 +239,12 @@ def sample_cameras(key, n: int, K_src, src_hw, *, out_hw=(320, 960), ranges=Synt
 
 def random_mirror(key, images, cx, p: float):
     """Mirror each image of ``images (N, h, w, C)`` left-right with probability ``p``; its label
-    ``cx (N,)`` (``cx_px / w``) follows.
-
-    The mirror of an image taken with ``(f, cx, cy, lam)`` is an image taken with ``(f, cx', cy,
-    lam)``, ``cx'_px = w - 1 - cx_px`` (pixel centres at integers): the division model is radial
-    and the pixels square, so ``f``, ``cy`` and ``lam`` do not change. A mirrored street is
-    another plausible street (traffic on the other side): twice the scenes for nothing."""
-    width = images.shape[2]
+    ``cx (N,)`` (``cx_px / w``) follows (:func:`jaxcal.camera.mirrored_cx`); ``f``, ``cy`` and
+    ``lam`` do not change. A mirrored street is another plausible street (traffic on the other
+    side): twice the scenes for nothing."""
     flip = jax.random.bernoulli(key, p, (images.shape[0],))
     images = jnp.where(flip[:, None, None, None], images[:, :, ::-1], images)
-    return images, jnp.where(flip, (width - 1) / width - cx, cx)
+    return images, jnp.where(flip, mirrored_cx(cx, images.shape[2]), cx)
 
 
 def box_downsample(images, factor: int):

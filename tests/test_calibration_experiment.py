@@ -285,7 +285,7 @@ def test_command_line_errors_are_one_line(tmp_path, capsys):
     assert capsys.readouterr().err.strip() == "error: source_focal must be positive, got 0.0"
     code = calibration.main(["--source-render-scale", "0", "--out", str(tmp_path)])
     assert code == 1
-    expected = "error: source_render_scale must be a positive integer, got 0"
+    expected = "error: source_render_scale must be an integer >= 1, got 0"
     assert capsys.readouterr().err.strip() == expected
 
 

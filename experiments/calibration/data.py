@@ -93,14 +93,13 @@ def synthetic_test_set(
 
         spec = "streets" if cache_dir is None else f"streets:{cache_dir}"
         options = {} if source_focal is None else {"K": centred_intrinsics(source_hw, source_focal)}
-        if source_render_scale != 1:  # absent at 1: the pools cached before it keep their keys
-            options["render_scale"] = source_render_scale
         source = make_source(
             spec,
             split="test",
             size=source_hw,
             n_scenes=n_scenes,
             views_per_scene=views_per_scene,
+            render_scale=source_render_scale,  # the pool key leaves out 1: old pools keep theirs
             **options,
         )
     warp = jax.jit(

@@ -68,10 +68,9 @@ def check_config(config: CalibrationConfig) -> CalibrationConfig:
         raise ValueError(f"methods must be some of {list(methods.METHODS)}, got {config.methods}")
     if config.source_focal is not None and not config.source_focal > 0:
         raise ValueError(f"source_focal must be positive, got {config.source_focal}")
-    if not (isinstance(config.source_render_scale, int) and config.source_render_scale >= 1):
-        raise ValueError(
-            f"source_render_scale must be a positive integer, got {config.source_render_scale!r}"
-        )
+    from jaxcal.warp import check_positive_int
+
+    check_positive_int(config.source_render_scale, "source_render_scale")
     if config.focal_range is not None and not 0 < config.focal_range[0] < config.focal_range[1]:
         raise ValueError(f"focal_range must be 0 < low < high, got {config.focal_range}")
     if not config.synthetic and not config.kitti:
