@@ -635,6 +635,7 @@ def run(args) -> int:
 
         predictor = load_predictor(args.checkpoint, mirror=args.mirror)
     checkpoint = predictor.checkpoint if predictor is not None else None
+    mirror_averaged = predictor.mirror if predictor is not None else None
     total = _expected_frames(sources, args.every, args.max_frames)
     show_progress = not args.quiet and total > 1
     with _progress(status_console, show_progress) as bar:
@@ -644,8 +645,8 @@ def run(args) -> int:
     if args.sequence or any(s.kind == "video" for s in sources):
         aggregate = aggregate_records(records, first=args.sequence_frames, method=args.aggregate)
     document = calibration_document(
-        records, checkpoint=checkpoint, method=args.method, aggregate=aggregate,
-        skipped=errors.skipped,
+        records, checkpoint=checkpoint, method=args.method, mirror_averaged=mirror_averaged,
+        aggregate=aggregate, skipped=errors.skipped,
     )  # fmt: skip
     if args.json == "-":
         sys.stdout.write(dumps_document(document))

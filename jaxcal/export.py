@@ -8,15 +8,16 @@ the image is returned beside the file (and written into it as a comment).
 
 The jaxcal JSON document::
 
-    {"version": 1, "checkpoint": "...", "method": "network",
+    {"version": 1, "checkpoint": "...", "method": "network", "mirror_averaged": true,
      "images": [{"path": ..., "width": W, "height": H, "f": ..., "cx": ..., "cy": ...,
                  "lam": ..., "K": [[...], [...], [...]]}, ...],
      "aggregate": {"method": "median", "n": 100, "f": ..., "cx": ..., "cy": ..., "lam": ...,
                    "K": ..., "width": W, "height": H, "spread": {...}, "alternative": {...}},
      "skipped": [{"path": ..., "error": ...}]}
 
-``aggregate`` and ``skipped`` are optional; ``f``, ``lam`` and ``K`` may be ``null`` where the
-method cannot estimate them (plumb lines give no focal length). :data:`CALIBRATION_SCHEMA` is the
+``mirror_averaged`` (network estimates only), ``aggregate`` and ``skipped`` are optional; ``f``,
+``lam`` and ``K`` may be ``null`` where the method cannot estimate them (plumb lines give no focal
+length). :data:`CALIBRATION_SCHEMA` is the
 JSON Schema of the document; :func:`validate_document` checks it (a small built-in validator of
 the keywords the schema uses, so no extra dependency) plus the consistency of ``K`` with
 ``f, cx, cy``.
@@ -87,6 +88,7 @@ CALIBRATION_SCHEMA = {
         "version": {"const": SCHEMA_VERSION},
         "checkpoint": {"type": ["string", "null"]},
         "method": {"type": "string"},
+        "mirror_averaged": {"type": "boolean"},
         "images": {"type": "array", "items": _IMAGE},
         "aggregate": _AGGREGATE,
         "skipped": {
@@ -240,11 +242,15 @@ def calibration_document(
     *,
     checkpoint: str | None,
     method: str = "network",
+    mirror_averaged: bool | None = None,
     aggregate: dict | None = None,
     skipped: list[dict] | None = None,
 ) -> dict:
-    """The JSON document of a run (validated)."""
+    """The JSON document of a run (validated). ``mirror_averaged`` (for ``method="network"``):
+    whether each estimate is the mean of the network on the image and on its mirror."""
     document = {"version": SCHEMA_VERSION, "checkpoint": checkpoint, "method": method}
+    if mirror_averaged is not None:
+        document["mirror_averaged"] = bool(mirror_averaged)
     document["images"] = list(images)
     if aggregate is not None:
         document["aggregate"] = aggregate

@@ -128,7 +128,9 @@ def test_estimates_are_mirror_averaged_unless_no_mirror(tmp_path, capsys, checkp
             *flags,
         )  # fmt: skip
         assert code == 0, err
-        record = export.read_json(out_json)["images"][0]
+        document = export.read_json(out_json)
+        assert document["mirror_averaged"] is mirror
+        record = document["images"][0]
         expected = load_predictor(checkpoint, mirror=mirror)(image)
         for name in ("f", "cx", "cy", "lam"):
             assert record[name] == pytest.approx(float(getattr(expected, name)[0]), rel=1e-5)
@@ -179,7 +181,9 @@ def test_lines_method_end_to_end(tmp_path, capsys):
     )
     code, out, err = _run(capsys, path, "--method", "lines", "--json", "-", "--quiet")
     assert code == 0, err
-    (record,) = json.loads(out)["images"]
+    document = json.loads(out)
+    assert "mirror_averaged" not in document  # a network's option, not the plumb lines'
+    (record,) = document["images"]
     assert record["f"] is None and record["lam"] is None and record["K"] is None
     assert record["k_diag"] < 0
     code, out, err = _run(capsys, path, "--method", "lines", "--focal", f, "--json", "-")

@@ -70,6 +70,7 @@ def _broken(edit):
         (lambda d: d["images"][0]["K"][0].__setitem__(2, 700.0), r"images\[0\]\.K: does not"),
         (lambda d: d["aggregate"].pop("n"), r"aggregate: missing key 'n'"),
         (lambda d: d["skipped"][0].pop("error"), r"skipped\[0\]: missing key 'error'"),
+        (lambda d: d.update(mirror_averaged=1), r"\$\.mirror_averaged: must be boolean"),
     ],
 )
 def test_validator_names_the_offending_key(edit, message):
