@@ -233,9 +233,11 @@ PRESETS = {
     #   fixed budget the decay buys the final accuracy that a constant rate leaves on the table;
     #   the shipped model went on with --init jaxcal:RUN --epochs 25 (another 500K images);
     # - photometric augmentation (jaxcal.augment defaults) for the step from rendered to real.
-    # What it reaches (jaxcal/assets/MODEL_CARD.md; the shipped model went on to sharp sources and
-    # then --scenes 4000 and 8000 with --mirror 0.5): absolute lam error 0.09-0.13 (a constant
-    # guess: 0.25), f median relative error 0.08-0.13; the principal point is not learnt.
+    # What it reaches (jaxcal/assets/MODEL_CARD.md; the shipped model went on to sharp sources,
+    # then --scenes 4000 and 8000 with --mirror 0.5, then 400x1040 sources, which no training
+    # image magnifies at this input, where 320x830 ones are magnified 1.19x at f 1.8): absolute
+    # lam error 0.09-0.13 (a constant guess: 0.25), f median relative error 0.07-0.13; the
+    # principal point is not learnt.
     "cpu": TrainConfig(
         preset="cpu",
         width=16,
