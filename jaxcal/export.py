@@ -17,10 +17,9 @@ The jaxcal JSON document::
 
 ``mirror_averaged`` (network estimates only), ``aggregate`` and ``skipped`` are optional; ``f``,
 ``lam`` and ``K`` may be ``null`` where the method cannot estimate them (plumb lines give no focal
-length). :data:`CALIBRATION_SCHEMA` is the
-JSON Schema of the document; :func:`validate_document` checks it (a small built-in validator of
-the keywords the schema uses, so no extra dependency) plus the consistency of ``K`` with
-``f, cx, cy``.
+length). :data:`CALIBRATION_SCHEMA` is the JSON Schema of the document;
+:func:`validate_document` checks it (a small built-in validator of the keywords the schema uses,
+so no extra dependency) plus the consistency of ``K`` with ``f, cx, cy``.
 """
 
 from __future__ import annotations
