@@ -51,6 +51,10 @@ class TrainConfig:
     # Where the synthesis draws cameras (None: ranges). Separate, so that a network can be
     # fine-tuned on a wider box (--focal-range) without changing what its outputs mean.
     synthesis_ranges: tuple | None = None
+    # Which of lam and f the synthesis draws uniformly first (jaxcal.synth.sample_cameras):
+    # lam_first keeps lam uniform and thins f where strong distortion does not fit (low f, wide
+    # cameras); f_first keeps f uniform and thins the strongest lam instead.
+    camera_draw: str = "lam_first"
     # Warp at this multiple of image_hw and box-filter down (jaxcal.synth.synthesize): training
     # images antialiased as the predictor's area resize makes every input (1: the paper's warp).
     supersample: int = 1
@@ -143,6 +147,10 @@ class TrainConfig:
             raise ValueError(f"supersample must be an integer in [1, 8], got {self.supersample}")
         if not 0.0 <= self.mirror <= 1.0:
             raise ValueError(f"mirror must be a probability in [0, 1], got {self.mirror}")
+        if self.camera_draw not in ("lam_first", "f_first"):
+            raise ValueError(f"camera_draw must be lam_first or f_first, got {self.camera_draw!r}")
+        if self.camera_draw == "f_first" and self.synthesis_ranges_dict()["lam"][1] > 0:
+            raise ValueError("camera_draw f_first needs barrel synthesis ranges (lam <= 0)")
         for label, ranges in (("ranges", self.ranges), ("synthesis_ranges", self.synthesis_ranges)):
             _check_ranges(label, ranges)
         if self.width < 1 or self.val_images < 1:

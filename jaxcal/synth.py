@@ -198,12 +198,29 @@ def check_source_covers(K_src, src_hw, out_hw, ranges: SynthesisRanges, name: st
 # ---- sampling ---------------------------------------------------------------------------
 
 
-def sample_cameras(key, n: int, K_src, src_hw, *, out_hw=(320, 960), ranges=SynthesisRanges()):
+# How sample_cameras orders its draws (docs/synthesis.md, "Which parameter is drawn first").
+CAMERA_DRAWS = ("lam_first", "f_first")
+
+
+def sample_cameras(
+    key,
+    n: int,
+    K_src,
+    src_hw,
+    *,
+    out_hw=(320, 960),
+    ranges=SynthesisRanges(),
+    draw: str = "lam_first",
+):
     """Draw ``n`` feasible cameras for sources of size ``src_hw`` with intrinsics ``K_src``.
 
-    ``cx``, ``cy``, ``lam`` are uniform in their ranges; ``lam`` is shrunk to
-    :func:`min_feasible_lam` at ``f_max`` where it does not fit at all; ``f`` is uniform on
-    ``[max(f_low, f_min), f_high]``.
+    ``cx`` and ``cy`` are uniform in their ranges. ``draw="lam_first"`` (the default): ``lam``
+    is uniform, shrunk to :func:`min_feasible_lam` at ``f_high`` where it does not fit at all,
+    then ``f`` is uniform on ``[max(f_low, f_min(lam)), f_high]``: ``lam`` stays uniform, and
+    ``f`` is thin where strong distortion does not fit (low ``f``). ``draw="f_first"``: ``f``
+    is uniform on ``[max(f_low, f_min(0)), f_high]``, then ``lam`` is uniform on
+    ``[max(lam_low, lam_min(f)), lam_high]``: ``f`` stays uniform, and the strongest ``lam`` is
+    thin instead (barrel ranges only, ``lam_high <= 0``).
 
     Args:
       key: a typed PRNG key (``jax.random.key``).
@@ -211,30 +228,45 @@ def sample_cameras(key, n: int, K_src, src_hw, *, out_hw=(320, 960), ranges=Synt
       K_src: ``(n, 3, 3)`` or ``(3, 3)`` source intrinsics in pixels.
       src_hw, out_hw: static source and output sizes ``(h, w)``.
       ranges: :class:`SynthesisRanges`.
+      draw: static, one of :data:`CAMERA_DRAWS`.
 
     Returns:
       ``Camera`` with fields ``(n,)`` float32, normalized for the output image.
     """
+    check_camera_draw(draw, ranges)
     K_src = jnp.broadcast_to(jnp.asarray(K_src, jnp.float32), (n, 3, 3))
     key_cx, key_cy, key_lam, key_f = jax.random.split(key, 4)
 
     def uniform(k, interval):
         return jax.random.uniform(k, (n,), jnp.float32, interval[0], interval[1])
 
-    cx, cy, lam = (
-        uniform(key_cx, ranges.cx),
-        uniform(key_cy, ranges.cy),
-        uniform(key_lam, ranges.lam),
-    )
-    f_low, f_high = ranges.f
+    def between(k, low, high):  # per-camera bounds
+        return low + jax.random.uniform(k, (n,), jnp.float32) * (high - low)
+
+    cx, cy = uniform(key_cx, ranges.cx), uniform(key_cy, ranges.cy)
+    (f_low, f_high), lam_high = ranges.f, ranges.lam[1]
+    if draw == "f_first":
+        f_floor = min_feasible_focal(K_src, src_hw, cx, cy, lam_high, out_hw=out_hw)
+        f = between(key_f, jnp.clip(f_floor, f_low, f_high), f_high)
+        lam_floor = min_feasible_lam(K_src, src_hw, cx, cy, f, out_hw=out_hw)
+        lam = between(key_lam, jnp.clip(lam_floor, *ranges.lam), lam_high)
+        return Camera(f, cx, cy, lam)
+    lam = uniform(key_lam, ranges.lam)
     lam = jnp.where(
         lam < 0,
         jnp.maximum(lam, min_feasible_lam(K_src, src_hw, cx, cy, f_high, out_hw=out_hw)),
         lam,
     )
     f_min = jnp.clip(min_feasible_focal(K_src, src_hw, cx, cy, lam, out_hw=out_hw), f_low, f_high)
-    f = f_min + jax.random.uniform(key_f, (n,), jnp.float32) * (f_high - f_min)
+    f = between(key_f, f_min, f_high)
     return Camera(f, cx, cy, lam)
+
+
+def check_camera_draw(draw: str, ranges: SynthesisRanges) -> None:
+    if draw not in CAMERA_DRAWS:
+        raise ValueError(f"camera draw must be one of {CAMERA_DRAWS}, got {draw!r}")
+    if draw == "f_first" and ranges.lam[1] > 0:
+        raise ValueError(f"draw='f_first' needs barrel ranges (lam <= 0), got lam={ranges.lam}")
 
 
 def random_mirror(key, images, cx, p: float):
@@ -268,6 +300,7 @@ def synthesize(
     ranges=SynthesisRanges(),
     variants: int = 1,
     supersample: int = 1,
+    draw: str = "lam_first",
 ):
     """Warp a batch of calibrated images to random feasible cameras (the training data).
 
@@ -283,6 +316,7 @@ def synthesize(
         warp): where the camera is wider than the source's pixels allow, the output aliases,
         and how much depends on ``f``: a cue to ``f`` that antialiased inputs (a photograph
         area-resized to the network's size, :mod:`jaxcal.inference`) do not have.
+      draw: static: which of ``lam`` and ``f`` is drawn uniformly first (:func:`sample_cameras`).
 
     Returns:
       ``(images (B * variants, h, w, 3) float32 in [0, 1], cameras)``: output ``b * variants +
@@ -296,6 +330,7 @@ def synthesize(
         raise ValueError(f"synthesize: ranges must be SynthesisRanges, got {type(ranges).__name__}")
     check_positive_int(variants, "synthesize: variants")
     check_positive_int(supersample, "synthesize: supersample")
+    check_camera_draw(draw, ranges)
     warp_hw = (out_hw[0] * supersample, out_hw[1] * supersample)
     batch, src_h, src_w = images.shape[:3]
     if K_src.ndim == 3 and K_src.shape[0] != batch:
@@ -305,7 +340,7 @@ def synthesize(
     source = jnp.arange(batch * variants, dtype=jnp.int32) // variants
     K_each = jnp.broadcast_to(K_src, (batch, 3, 3))[source]
     cameras = sample_cameras(
-        key, batch * variants, K_each, (src_h, src_w), out_hw=warp_hw, ranges=ranges
+        key, batch * variants, K_each, (src_h, src_w), out_hw=warp_hw, ranges=ranges, draw=draw
     )
     source_x, source_y, _ = distortion_map(K_each, cameras, warp_hw)
     warped, _ = sample_image_stack(images, source[:, None, None], source_x, source_y)

@@ -211,9 +211,15 @@ def synthesis_ranges(config: TrainConfig) -> SynthesisRanges:
     return SynthesisRanges(**config.synthesis_ranges_dict())
 
 
-def synthesize_batch(key, batch: dict, config: TrainConfig, *, variants: int):
+# Validation cameras are always drawn lam first, whatever the training draw: validation
+# figures stay comparable between runs trained with either.
+VALIDATION_CAMERA_DRAW = "lam_first"
+
+
+def synthesize_batch(key, batch: dict, config: TrainConfig, *, variants: int, draw: str):
     """uint8 sources ``{"image": (B, H, W, 3), "K": (B, 3, 3)}`` -> ``(images (B variants, h, w,
-    3) float32, labels {name: (B variants,)})`` in the output image's normalized convention."""
+    3) float32, labels {name: (B variants,)})`` in the output image's normalized convention,
+    cameras drawn from ``synthesis_ranges(config)`` in the order ``draw``."""
     from jaxcal.synth import synthesize
 
     images, cameras = synthesize(
@@ -224,6 +230,7 @@ def synthesize_batch(key, batch: dict, config: TrainConfig, *, variants: int):
         ranges=synthesis_ranges(config),
         variants=variants,
         supersample=config.supersample,
+        draw=draw,
     )
     return images, {name: getattr(cameras, name) for name in PARAMETER_NAMES}
 
@@ -248,7 +255,9 @@ def l1_losses(predictions: dict, labels: dict, config: TrainConfig) -> dict:
 def training_images(step_key, batch: dict, config: TrainConfig):
     """A step's training images and labels: the synthesis, the random mirror, the photometric
     augmentation (validation images get the synthesis only)."""
-    images, labels = synthesize_batch(step_key, batch, config, variants=config.variants)
+    images, labels = synthesize_batch(
+        step_key, batch, config, variants=config.variants, draw=config.camera_draw
+    )
     if config.mirror:
         mirror_key = jax.random.fold_in(step_key, 2)
         images, cx = random_mirror(mirror_key, images, labels["cx"], config.mirror)
@@ -290,7 +299,10 @@ def eval_step(model_state: dict, batch: dict, key, *, graphdef, config: TrainCon
 
     def one_source(index, image, K):
         single = {"image": image[None], "K": K[None]}
-        return synthesize_batch(jax.random.fold_in(key, index), single, config, variants=variants)
+        key_i = jax.random.fold_in(key, index)
+        return synthesize_batch(
+            key_i, single, config, variants=variants, draw=VALIDATION_CAMERA_DRAW
+        )
 
     images, labels = jax.vmap(one_source)(batch["index"], batch["image"], batch["K"])
     images = images.reshape(-1, *images.shape[2:])
@@ -936,6 +948,11 @@ def parse_args(argv=None) -> argparse.Namespace:
         nargs=2,
         metavar=("LOW", "HIGH"),
         help="draw the synthetic cameras' f from [LOW, HIGH] (default: the heads' range)",
+    )
+    parser.add_argument(
+        "--camera-draw",
+        choices=("lam_first", "f_first"),
+        help="which of lam and f the synthetic cameras draw uniformly first (default: lam_first)",
     )
     parser.add_argument(
         "--scenes",

@@ -17,6 +17,7 @@ from jaxcal.synth import (
     SynthesisRanges,
     kitti_intrinsics,
     min_feasible_focal,
+    min_feasible_lam,
     random_mirror,
     reachable_fraction,
     required_source_extent,
@@ -33,7 +34,9 @@ synthesize_jit = jax.jit(
     synthesize, static_argnames=("out_hw", "ranges", "variants", "supersample")
 )
 distortion_map_jit = jax.jit(distortion_map, static_argnums=2)
-_sample_jit = jax.jit(sample_cameras, static_argnums=(1, 3), static_argnames=("out_hw", "ranges"))
+_sample_jit = jax.jit(
+    sample_cameras, static_argnums=(1, 3), static_argnames=("out_hw", "ranges", "draw")
+)
 
 
 def sample(key, n, K, src_hw, **options):
@@ -94,6 +97,28 @@ def test_lam_is_shrunk_when_no_focal_in_range_fits():
     assert valid.all() and inside_source(x, y, SRC_HW).all()
     shrunk = np.asarray(cameras.f) == np.float32(0.9)
     assert shrunk.any()
+
+
+def test_f_first_draw_keeps_f_uniform_and_every_pixel_inside():
+    # A wide source (f_px / W = 0.3): f = 0.5 fits without distortion at every principal point.
+    K_wide = np.array([[74.4, 0, 123.5], [0, 74.4, 37.0], [0, 0, 1]], np.float32)
+    ranges = SynthesisRanges(f=(0.5, 1.8))
+    both = {d: sample(jax.random.key(3), 20_000, K_wide, SRC_HW, out_hw=OUT_HW, ranges=ranges,
+                      draw=d) for d in ("lam_first", "f_first")}  # fmt: skip
+    f = np.asarray(both["f_first"].f)
+    np.testing.assert_allclose(np.quantile(f, [0.1, 0.25, 0.5]), [0.63, 0.825, 1.15], atol=0.02)
+    assert np.quantile(np.asarray(both["lam_first"].f), 0.1) > 0.63 + 0.03  # thin at low f
+    x, y, valid = source_pixels(both["f_first"], K_wide, OUT_HW)
+    assert valid.all() and inside_source(x, y, SRC_HW).all()
+    # lam fills exactly its feasible interval at each f: the strongest only at large f.
+    lam = np.asarray(both["f_first"].lam)
+    assert lam.min() >= -1.0 and lam.max() <= 0.0 and lam.min() < -0.98
+    cameras = both["f_first"]
+    floor = np.asarray(min_feasible_lam(K_wide, SRC_HW, cameras.cx, cameras.cy, cameras.f,
+                                        out_hw=OUT_HW))  # fmt: skip
+    assert np.all(lam >= np.maximum(floor, -1.0) - 1e-6)
+    low = f < 0.6
+    assert np.median(lam[low] / np.maximum(floor[low], -1.0)) == pytest.approx(0.5, abs=0.03)
 
 
 def test_pincushion_ranges_are_feasible_too():
@@ -301,6 +326,21 @@ def test_required_source_extent_makes_the_whole_box_reachable():
             "supersample must be an integer >= 1, got 0",
         ),
         (lambda: SynthesisRanges(f=(1.0, 0.5)), "low <= high"),
+        (
+            lambda: sample_cameras(jax.random.key(0), 2, K_SMALL, SRC_HW, draw="focal"),
+            "camera draw must be one of",
+        ),
+        (
+            lambda: sample_cameras(
+                jax.random.key(0),
+                2,
+                K_SMALL,
+                SRC_HW,
+                draw="f_first",
+                ranges=SynthesisRanges(lam=(-0.5, 0.5)),
+            ),  # fmt: skip
+            "needs barrel ranges",
+        ),
         (lambda: SynthesisRanges(cx=(0.0, 0.5)), "inside"),
         (lambda: SynthesisRanges(lam=(float("nan"), 0.0)), "finite"),
     ],

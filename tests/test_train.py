@@ -122,8 +122,9 @@ def test_config_round_trips_through_json_with_its_augmentation():
     assert config_from_dict({"preset": "old"}).augment == AugmentConfig.none()
 
 
-def test_augmentation_is_applied_in_the_train_step():
-    # The same step (same sources, same cameras) with and without augmentation.
+def test_augmentation_and_camera_draw_are_applied_in_the_train_step():
+    # The same step (same sources, same key) with and without augmentation, and with the
+    # cameras drawn f first.
     mesh = train.make_mesh()
     source = TextureSource(2)
     batch = train.global_batch(
@@ -131,13 +132,14 @@ def test_augmentation_is_applied_in_the_train_step():
         mesh,
     )
     losses = []
-    for augment in (AugmentConfig.none(), AugmentConfig()):
-        config = dataclasses.replace(CONFIG, augment=augment)
+    variants = [(AugmentConfig.none(), "lam_first"), (AugmentConfig(), "lam_first")]
+    for augment, draw in [*variants, (AugmentConfig.none(), "f_first")]:
+        config = dataclasses.replace(CONFIG, augment=augment, camera_draw=draw)
         graphdef, _, state = train.create_train_state(config, key=jax.random.key(0), total_steps=4)
         step = train.jit_train_step(graphdef, config, 4, mesh)
         _, metrics = step(jax.device_put(state, train.replicated(mesh)), batch)
         losses.append(float(metrics["loss"]))
-    assert np.all(np.isfinite(losses)) and losses[0] != losses[1]
+    assert np.all(np.isfinite(losses)) and len(set(losses)) == 3
 
 
 def test_jaxcal_init_starts_from_the_trained_network(tmp_path):
@@ -404,9 +406,11 @@ def test_supersampled_training_images_are_the_box_filtered_warp():
     }
     config = dataclasses.replace(CONFIG, supersample=2)
     key = jax.random.key(5)
-    images, labels = train.synthesize_batch(key, batch, config, variants=2)
+    images, labels = train.synthesize_batch(key, batch, config, variants=2, draw="lam_first")
     large_config = dataclasses.replace(CONFIG, image_hw=tuple(2 * v for v in CONFIG.image_hw))
-    large, large_labels = train.synthesize_batch(key, batch, large_config, variants=2)
+    large, large_labels = train.synthesize_batch(
+        key, batch, large_config, variants=2, draw="lam_first"
+    )
     assert images.shape == (4, *CONFIG.image_hw, 3)
     reduced = np.asarray(large).reshape(4, CONFIG.image_hw[0], 2, CONFIG.image_hw[1], 2, 3)
     np.testing.assert_allclose(np.asarray(images), reduced.mean((2, 4)), atol=1e-5)
@@ -424,7 +428,9 @@ def test_mirrored_training_images_carry_their_mirrored_principal_point():
     plain = dataclasses.replace(CONFIG, augment=AugmentConfig.none())
     key = jax.random.key(4)
     images, labels = train.training_images(key, batch, plain)
-    synthesized, synthesized_labels = train.synthesize_batch(key, batch, plain, variants=2)
+    synthesized, synthesized_labels = train.synthesize_batch(
+        key, batch, plain, variants=2, draw="lam_first"
+    )
     np.testing.assert_array_equal(images, synthesized)
     mirrored, mirrored_labels = train.training_images(
         key, batch, dataclasses.replace(plain, mirror=1.0)
@@ -459,13 +465,25 @@ def test_focal_range_widens_the_synthesis_but_not_the_heads(tmp_path):
     batch = {"image": rng.integers(0, 256, (64, 94, 310, 3), dtype=np.uint8),
              "K": np.tile(K, (64, 1, 1))}  # fmt: skip
     wide = with_focal_range(dataclasses.replace(CONFIG, source_hw=(94, 310)), 0.5, 1.8)
-    _, labels = train.synthesize_batch(jax.random.key(0), batch, wide, variants=1)
+    _, labels = train.synthesize_batch(jax.random.key(0), batch, wide, variants=1, draw="lam_first")
     f = np.asarray(labels["f"])
     assert f.min() >= 0.5 and f.max() <= 1.8 and np.mean(f < 0.6) > 0.02
-    _, paper = train.synthesize_batch(jax.random.key(0), batch, CONFIG, variants=1)
+    _, paper = train.synthesize_batch(
+        jax.random.key(0), batch, CONFIG, variants=1, draw="lam_first"
+    )
     assert np.asarray(paper["f"]).min() >= 0.6
     with pytest.raises(ValueError, match=r"synthesis_ranges: f needs finite low < high"):
         with_focal_range(CONFIG, 0.9, 0.5).validate()
+
+
+def test_camera_draw_flag_reaches_the_train_step_but_not_validation(tmp_path):
+    args = train.parse_args(["--preset", "smoke", "--camera-draw", "f_first"])
+    config = train.resolve_config(args, tmp_path)
+    assert config.camera_draw == "f_first" and train.PRESETS["smoke"].camera_draw == "lam_first"
+    assert config_from_dict(json.loads(json.dumps(config.to_json_dict()))) == config
+    assert train.VALIDATION_CAMERA_DRAW == "lam_first"
+    with pytest.raises(ValueError, match="camera_draw must be lam_first or f_first"):
+        dataclasses.replace(CONFIG, camera_draw="f").validate()
 
 
 def test_scenes_flag_sets_the_training_split_and_its_records(tmp_path, monkeypatch):
