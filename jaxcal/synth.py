@@ -9,9 +9,10 @@ Feasibility: no output pixel may sample outside its source. ``cx``, ``cy`` and `
 uniformly; the smallest feasible ``f`` for them is computed in closed form
 (:func:`min_feasible_focal`) and ``f`` is drawn uniformly from the feasible part of its range.
 When even the largest ``f`` is infeasible, ``lam`` is shrunk towards 0 to the strongest barrel
-distortion that fits at that ``f`` (:func:`min_feasible_lam`). docs/synthesis.md derives the
-rule and measures how far the resulting labels are from uniform; ``python -m jaxcal.synth``
-reproduces those figures.
+distortion that fits at that ``f`` (:func:`min_feasible_lam`). ``draw="f_first"`` orders it the
+other way: ``f`` uniform first, then ``lam`` on its feasible part, which keeps wide cameras as
+common as narrow ones. docs/synthesis.md derives the rule and measures how far the resulting
+labels are from uniform; ``python -m jaxcal.synth`` reproduces those figures.
 
 Everything under :func:`synthesize` is pure ``jnp`` (``out_hw``, ``ranges`` and ``variants`` are
 static): it runs inside ``jit`` on CPU and GPU and is reproducible from the key.
@@ -415,14 +416,23 @@ def reachable_fraction(K_src, src_hw, *, out_hw=(320, 960), ranges=SynthesisRang
 
 
 def label_statistics(
-    key, K_src, src_hw, *, out_hw=(320, 960), ranges=SynthesisRanges(), n=200_000, bins=12
+    key,
+    K_src,
+    src_hw,
+    *,
+    out_hw=(320, 960),
+    ranges=SynthesisRanges(),
+    n=200_000,
+    bins=12,
+    draw="lam_first",
 ) -> dict:
     """Quantiles and histograms of ``n`` sampled labels against the uniform distribution.
 
     For each parameter: quantiles at 5, 25, 50, 75, 95 % (uniform would give
     ``low + q (high - low)``), the histogram over ``bins`` equal bins as fractions, and the
-    Kolmogorov-Smirnov distance to the uniform distribution on the range."""
-    cameras = sample_cameras(key, n, K_src, src_hw, out_hw=out_hw, ranges=ranges)
+    Kolmogorov-Smirnov distance to the uniform distribution on the range; ``draw`` as in
+    :func:`sample_cameras`."""
+    cameras = sample_cameras(key, n, K_src, src_hw, out_hw=out_hw, ranges=ranges, draw=draw)
     report = {}
     for name in ("f", "cx", "cy", "lam"):
         values = np.sort(np.asarray(getattr(cameras, name), np.float64))
@@ -442,14 +452,14 @@ def label_statistics(
     return report
 
 
-def _save_figure(path, K_src, src_hw, *, out_hw, ranges, key):
+def _save_figure(path, K_src, src_hw, *, out_hw, ranges, key, draw="lam_first"):
     """Histograms of sampled f and lam and the feasible region of (f, lam) at the centre."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    cameras = sample_cameras(key, 200_000, K_src, src_hw, out_hw=out_hw, ranges=ranges)
+    cameras = sample_cameras(key, 200_000, K_src, src_hw, out_hw=out_hw, ranges=ranges, draw=draw)
     figure, axes = plt.subplots(1, 3, figsize=(13, 3.6))
     for axis, name in zip(axes[:2], ("f", "lam"), strict=True):
         axis.hist(
@@ -479,20 +489,44 @@ def _save_figure(path, K_src, src_hw, *, out_hw, ranges, key):
 def main(argv=None):
     parser = argparse.ArgumentParser(
         prog="python -m jaxcal.synth",
-        description="How far the sampled labels are from uniform for a KITTI-sized source.",
+        description="How far the sampled labels are from uniform (default: a KITTI source).",
     )
     parser.add_argument("--n", type=int, default=200_000, help="labels to sample")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--figure", help="write the histograms to this PNG (needs matplotlib)")
+    parser.add_argument(
+        "--source", type=float, nargs=3, metavar=("H", "W", "F_OVER_W"),
+        help="a centred pinhole source of this size and f_px / W instead of KITTI's camera",
+    )  # fmt: skip
+    parser.add_argument("--out-hw", type=int, nargs=2, default=(320, 960), metavar=("H", "W"))
+    parser.add_argument("--focal-range", type=float, nargs=2, metavar=("LOW", "HIGH"))
+    parser.add_argument("--draw", choices=CAMERA_DRAWS, default="lam_first")
     args = parser.parse_args(argv)
     if args.n < 1:
         parser.error("--n must be >= 1")
-    K_src, ranges, out_hw = kitti_intrinsics(), SynthesisRanges(), (320, 960)
+    try:
+        ranges = (
+            SynthesisRanges() if args.focal_range is None else SynthesisRanges(f=args.focal_range)
+        )
+        check_camera_draw(args.draw, ranges)
+    except ValueError as error:
+        parser.error(str(error))
+    out_hw = tuple(args.out_hw)
+    if args.source is None:
+        K_src, src_hw = kitti_intrinsics(), KITTI_HW
+    else:
+        src_hw = (int(args.source[0]), int(args.source[1]))
+        K_src = centred_intrinsics(src_hw, args.source[2])
     key = jax.random.key(args.seed)
-    stats = label_statistics(key, K_src, KITTI_HW, out_hw=out_hw, ranges=ranges, n=args.n)
-    reach = reachable_fraction(K_src, KITTI_HW, out_hw=out_hw, ranges=ranges)
+    stats = label_statistics(
+        key, K_src, src_hw, out_hw=out_hw, ranges=ranges, n=args.n, draw=args.draw
+    )
+    reach = reachable_fraction(K_src, src_hw, out_hw=out_hw, ranges=ranges)
     need = required_source_extent(out_hw, ranges)
-    print(f"source 1242x375 f=721.5 c=(609.6, 172.9) -> output {out_hw[1]}x{out_hw[0]}")
+    print(
+        f"source {src_hw[1]}x{src_hw[0]} f={K_src[0, 0]:.1f} c=({K_src[0, 2]:.1f}, "
+        f"{K_src[1, 2]:.1f}) -> output {out_hw[1]}x{out_hw[0]}, f in {ranges.f}, {args.draw}"
+    )
     print(f"{'label':>5} {'q05':>8} {'q25':>8} {'q50':>8} {'q75':>8} {'q95':>8} {'KS':>6}")
     for name, entry in stats.items():
         q = entry["quantiles"]
@@ -509,16 +543,18 @@ def main(argv=None):
     print("wider pinhole sources of the same size (principal point at the centre):")
     print(f"{'f_src / W':>10} {'hfov deg':>9} {'vfov deg':>9} {'box':>6} {'lam reachable':>14}")
     for f_over_w in (0.58, 0.45, 0.35, 0.25, 0.15):
-        wide = centred_intrinsics(KITTI_HW, f_over_w)
-        fraction = reachable_fraction(wide, KITTI_HW, out_hw=out_hw, ranges=ranges)
+        wide = centred_intrinsics(src_hw, f_over_w)
+        fraction = reachable_fraction(wide, src_hw, out_hw=out_hw, ranges=ranges)
         hfov = 2 * math.degrees(math.atan(0.5 / f_over_w))
-        vfov = 2 * math.degrees(math.atan(0.5 * KITTI_HW[0] / (f_over_w * KITTI_HW[1])))
+        vfov = 2 * math.degrees(math.atan(0.5 * src_hw[0] / (f_over_w * src_hw[1])))
         print(
             f"{f_over_w:10.2f} {hfov:9.1f} {vfov:9.1f} {fraction['box']:6.3f} "
             f"{fraction['lam_reachable']:14.3f}"
         )
     if args.figure:
-        _save_figure(args.figure, K_src, KITTI_HW, out_hw=out_hw, ranges=ranges, key=key)
+        _save_figure(
+            args.figure, K_src, src_hw, out_hw=out_hw, ranges=ranges, key=key, draw=args.draw
+        )
         print(f"wrote {args.figure}")
     print(json.dumps({"labels": stats, "reachable": reach, "required_source": need}))
 

@@ -383,3 +383,18 @@ def test_drawn_street_image_is_calibrated_by_its_K():
         assert white.size, v
         assert abs(white.mean() - expected) < 1.5, (v, white.mean(), expected)
     assert f == pytest.approx(721.5)
+
+
+def test_cli_reports_which_label_each_draw_keeps_uniform(capsys):
+    from jaxcal import synth
+
+    source = ["--source", "400", "1040", "0.35", "--out-hw", "64", "192", "--n", "20000"]
+    ks = {}
+    for draw in ("lam_first", "f_first"):
+        synth.main([*source, "--focal-range", "0.5", "1.8", "--draw", draw])
+        labels = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["labels"]
+        ks[draw] = {name: labels[name]["ks_to_uniform"] for name in ("f", "lam")}
+    assert ks["lam_first"]["lam"] < 0.02 < 0.05 < ks["lam_first"]["f"]
+    assert ks["f_first"]["f"] < 0.02 < 0.04 < ks["f_first"]["lam"]
+    with pytest.raises(SystemExit):
+        synth.main(["--draw", "f_first", "--focal-range", "0.5"])
