@@ -273,7 +273,23 @@ def test_run_end_to_end_on_synthetic_and_kitti(tmp_path, checkpoint, kitti_root)
         and handcrafted["summary"]["lam"]["p50"] is None
     )
     table = (out / "table.md").read_text()
-    assert table.count("| DeepSup |") == 2 and "unavailable" in table and "fail / fail" in table
+    assert table.count("| DeepSup |") == 4 and "unavailable" in table and "fail / fail" in table
+    assert table.count("| Signed f error, median |") == 2
+    bands = deepsup["f_bias_by_band"]
+    assert sum(b["n"] for b in bands) == 6 and all(b["median"] is not None for b in bands)
+
+
+def test_focal_bias_is_the_signed_median_per_band():
+    labels = np.array([[0.55, 0.5, 0.5, -0.2], [0.58, 0.5, 0.5, -0.3], [1.0, 0.5, 0.5, -0.1],
+                       [1.6, 0.5, 0.5, 0.0], [2.0, 0.5, 0.5, 0.0]])  # fmt: skip
+    predictions = labels.copy()
+    predictions[:, 0] = [0.66, 0.58 * 1.1, 0.9, 1.6, np.nan]  # +20 %, +10 %, -10 %, 0, missing
+    bands = metrics.focal_bias_by_band(predictions, labels)
+    assert [(b["low"], b["high"], b["n"]) for b in bands] == [
+        (0.0, 0.6, 2), (0.9, 1.2, 1), (1.5, None, 2)
+    ]  # fmt: skip
+    medians = [b["median"] for b in bands]
+    np.testing.assert_allclose(medians, [0.15, -0.1, 0.0], atol=1e-12)
 
 
 def test_command_line_errors_are_one_line(tmp_path, capsys):

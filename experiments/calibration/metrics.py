@@ -19,6 +19,9 @@ from jaxcal.models import lam_image
 # The order of the paper's Fig. 7 panels, then the absolute lam error and the lam / f**2 error.
 REPORTED = ("lam", "f", "cx", "cy", "lam_abs", "lam_image")
 PERCENTILES = (50, 90)
+# Bands of the true f for the signed f error: a network pulls its estimates towards the middle of
+# what it was trained on, so wide cameras (low f) read long and narrow ones short.
+FOCAL_BANDS = (0.0, 0.6, 0.7, 0.9, 1.2, 1.5, np.inf)
 
 
 def errors(predictions: np.ndarray, labels: np.ndarray) -> dict[str, np.ndarray]:
@@ -60,6 +63,24 @@ def summarize(per_image: dict[str, np.ndarray]) -> dict[str, dict]:
         row["n"] = int(len(values))
         summary[name] = row
     return summary
+
+
+def focal_bias_by_band(predictions: np.ndarray, labels: np.ndarray, edges=FOCAL_BANDS) -> list:
+    """Per band ``[low, high)`` of the true ``f`` holding images: ``{"low", "high" (``None``: open),
+    "n", "median"}``, the median signed relative error ``(f - f_true) / f_true`` of the estimated
+    ones (``None`` where the band has none)."""
+    f, f_true = np.asarray(predictions, np.float64)[:, 0], np.asarray(labels, np.float64)[:, 0]
+    bands = []
+    for low, high in zip(edges[:-1], edges[1:], strict=True):
+        inside = (f_true >= low) & (f_true < high)
+        if not inside.any():
+            continue
+        signed = (f[inside] - f_true[inside]) / f_true[inside]
+        signed = signed[np.isfinite(signed)]
+        median = float(np.median(signed)) if len(signed) else None
+        high = float(high) if np.isfinite(high) else None  # None: no upper end
+        bands.append({"low": float(low), "high": high, "n": int(inside.sum()), "median": median})
+    return bands
 
 
 def cdf(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -92,6 +92,9 @@ def evaluate(test_set: data.TestSet, networks, config: CalibrationConfig) -> dic
         if predicted["available"]:
             per_image = metrics.errors(predicted["predictions"], test_set.labels)
             row["summary"] = metrics.summarize(per_image)
+            row["f_bias_by_band"] = metrics.focal_bias_by_band(
+                predicted["predictions"], test_set.labels
+            )
             row["errors"] = {k: v.tolist() for k, v in per_image.items()}
             row["predictions"] = predicted["predictions"].tolist()
         rows[key] = row
@@ -110,6 +113,28 @@ def _cell(row: dict, name: str) -> str:
     return f"{fmt(entry['p50'])} / {fmt(entry['p90'])}"
 
 
+def _band(entry: dict) -> str:
+    if entry["high"] is None:
+        return f"f >= {entry['low']:g}"
+    return f"f {entry['low']:g}-{entry['high']:g}"
+
+
+def _bias_table(rows) -> list[str]:
+    """Median signed relative error of ``f`` per band of the true ``f`` (n images), per method."""
+    rows = [row for row in rows if row["available"]]
+    if not rows:
+        return []
+    bands = rows[0]["f_bias_by_band"]
+    header = "| Signed f error, median | " + " | ".join(f"{_band(b)} ({b['n']})" for b in bands)
+    lines = [header + " |", "| --- |" + " --- |" * len(bands)]
+    for row in rows:
+        cells = [
+            "n/a" if b["median"] is None else f"{b['median']:+.3f}" for b in row["f_bias_by_band"]
+        ]
+        lines.append(f"| {row['label']} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def markdown_table(results: dict) -> str:
     """Per test set: median / 90th percentile of each error, per method."""
     parts = []
@@ -124,12 +149,14 @@ def markdown_table(results: dict) -> str:
             missing = row["summary"]["f"]["failures"], row["summary"]["lam"]["failures"]
             cells = " | ".join(_cell(row, n) for n in metrics.REPORTED)
             parts.append(f"| {row['label']} | {cells} | {missing[0]}, {missing[1]} |")
-        parts.append("")
+        parts += ["", *_bias_table(test_set["methods"].values()), ""]
     note = (
         "Relative errors |p - p_true| / |p_true|, median / 90th percentile; 'fail' where that "
         "percentile falls on images the method could not estimate; 'abs. lam error' is "
         "|lam - lam_true|; 'lam / f^2' is the relative error of the distortion in image units "
-        "(what the pixels show, apart from the focal length)."
+        "(what the pixels show, apart from the focal length). The signed f error "
+        "(f - f_true) / f_true per band of the true f shows the pull towards the middle of the "
+        "training range: positive reads long."
     )
     return "\n".join(parts) + "\n" + note + "\n"
 
