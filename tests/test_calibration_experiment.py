@@ -87,6 +87,7 @@ def test_relative_errors_and_percentiles_by_hand():
         "p90": pytest.approx(0.2),
         "failures": 1,
         "n": 4,
+        "undefined": 0,
     }
     assert summary["lam"]["p50"] == pytest.approx(0.25) and summary["lam"]["p90"] == pytest.approx(
         0.5
@@ -98,6 +99,21 @@ def test_relative_errors_and_percentiles_by_hand():
     # Most images without an estimate: the median itself is a failure.
     summary = metrics.summarize({**per_image, "f": np.array([0.1, math.inf, math.inf, math.inf])})
     assert summary["f"]["p50"] is None and summary["f"]["failures"] == 3
+
+
+def test_relative_error_without_a_true_value_is_left_out():
+    # A photograph without distortion: lam_true = 0, its relative error undefined, not a failure.
+    labels = np.array([[1.0, 0.5, 0.5, 0.0], [1.0, 0.5, 0.5, -0.4], [1.0, 0.5, 0.5, -0.4]])
+    predictions = np.array([[1.0, 0.5, 0.5, -0.2], [1.0, 0.5, 0.5, -0.2], [1.0, 0.5, 0.5, -0.3]])
+    per_image = metrics.errors(predictions, labels)
+    assert np.isnan(per_image["lam"][0]) and np.isnan(per_image["lam_image"][0])
+    np.testing.assert_allclose(per_image["lam_abs"], [0.2, 0.2, 0.1], atol=1e-12)
+    summary = metrics.summarize(per_image)
+    assert summary["lam"]["n"] == 2 and summary["lam"]["undefined"] == 1
+    assert summary["lam"]["failures"] == 0 and summary["lam"]["p50"] == pytest.approx(0.25)
+    values, fraction = metrics.cdf(per_image["lam"])
+    np.testing.assert_allclose(values, [0.25, 0.5])
+    np.testing.assert_allclose(fraction, [0.5, 1.0])
 
 
 def test_errors_refuse_mismatched_shapes():
@@ -357,3 +373,38 @@ def test_focal_range_draws_the_test_cameras_there(tmp_path, capsys):
     code = calibration.main(["--focal-range", "0.8", "0.5", "--out", str(tmp_path)])
     assert code == 1
     assert capsys.readouterr().err.strip().startswith("error: focal_range must be 0 < low < high")
+
+
+# ---- real photographs -------------------------------------------------------------------------
+
+
+def test_middlebury_folder_is_the_photographs_through_their_labelled_cameras(tmp_path):
+    pytest.importorskip("skimage")
+    from experiments.calibration import middlebury
+
+    out = tmp_path / "photos"
+    middlebury.write_folder(out, lams=(-0.5,))
+    test_set = data.photos_test_set(out)
+    assert test_set.images.shape == (4, 500, 741, 3) and test_set.info["hw"] == [500, 741]
+    by_name = dict(zip(test_set.info["files"], test_set.labels, strict=True))
+    np.testing.assert_allclose(by_name["motorcycle_left.png"], [994.978 / 741, 311.193 / 741,
+                               254.877 / 500, 0.0], rtol=1e-6)  # fmt: skip
+    assert by_name["motorcycle_right.png"][1] == pytest.approx(342.279 / 741, rel=1e-6)
+    # The distorted view, re-made in numpy and OpenCV from its label: pixel -> normalized ->
+    # undistorted (division model) -> the photograph's pixel, sampled bilinearly.
+    f, cx, cy, lam = by_name["motorcycle_left_lam-0.5.png"]
+    assert lam == pytest.approx(-0.5) and f > 994.978 / 741
+    source = middlebury.photo("motorcycle_left.png").astype(np.float32)
+    y, x = np.mgrid[0:500, 0:741].astype(np.float64)
+    s_x, s_y = (x - cx * 741) / (f * 741), (y - cy * 500) / (f * 741)
+    scale = 1.0 / (1.0 + lam * (s_x**2 + s_y**2))
+    map_x = (994.978 * s_x * scale + 311.193).astype(np.float32)
+    map_y = (994.978 * s_y * scale + 254.877).astype(np.float32)
+    assert map_x.min() >= 0 and map_x.max() <= 740 and map_y.min() >= 0 and map_y.max() <= 499
+    expected = cv2.remap(source, map_x, map_y, cv2.INTER_LINEAR)
+    view = test_set.images[test_set.info["files"].index("motorcycle_left_lam-0.5.png")]
+    assert np.abs(view.astype(np.float32) - expected).mean() < 0.6  # uint8 rounding
+    # The widest such view: the corners reach the photograph's border.
+    assert min(map_x.min(), map_y.min(), 740 - map_x.max(), 499 - map_y.max()) < 0.5
+    with pytest.raises(ValueError, match="lam values must be in"):
+        middlebury.write_folder(tmp_path / "bad", lams=(0.5,))

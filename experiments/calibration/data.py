@@ -6,6 +6,11 @@ random cameras in the paper's ranges, exactly as training images are made; the l
 cameras, in the normalized convention of the synthesized image. Images are quantized to uint8,
 as any photograph is.
 
+Photos: every image of a calibrated folder (jaxcal.data.folder's format: a calibration file, per
+image or shared, with ``lam``), brought to the first image's size; the labels are each image's
+own calibration (``python -m experiments.calibration.middlebury`` writes such a folder of real
+photographs).
+
 KITTI: every ``every``-th frame of ``2011_10_03_drive_0027`` (camera 2, unrectified "extract"
 layout, 1392x512); one ground truth for all frames, the division model fitted to the drive's
 OpenCV calibration (:func:`jaxcal.data.kitti.load_drive`, :meth:`jaxcal.Camera.from_opencv`).
@@ -167,3 +172,28 @@ def kitti_test_set(root, *, every: int = 10, max_frames: int | None = None) -> T
         "ground_truth": dict(zip(PARAMETER_NAMES, labels[0].tolist(), strict=True)),
     }
     return TestSet(f"KITTI {drive_name}", images, labels, info)
+
+
+def photos_test_set(root) -> TestSet:
+    """Every image of the calibrated folder ``root`` at its first image's size (any other is
+    centre-cropped to that aspect and resized, its calibration following)."""
+    from jaxcal.data.folder import FolderSource, list_images
+    from jaxcal.data.images import read_image
+
+    root = Path(root).expanduser()
+    first = list_images(root, False)[:1] if root.is_dir() else []
+    if not first:
+        raise ValueError(f"{root}: no calibrated images (a folder with images and calibration)")
+    hw = read_image(first[0]).shape[:2]
+    source = FolderSource(root, split="all", size=hw)
+    records = [source[i] for i in range(len(source))]
+    labels = np.stack(
+        [_labels(Camera.from_K(r["K"], hw, float(r.get("lam", 0.0)))) for r in records]
+    )
+    info = {
+        "kind": "photos",
+        "folder": root.name,
+        "files": [Path(p).name for p in source.paths],
+        "hw": list(hw),
+    }
+    return TestSet(f"photos {root.name}", np.stack([r["image"] for r in records]), labels, info)

@@ -4,7 +4,9 @@
 (the hand-crafted estimator finds too few curves, or no orthogonal vanishing points for ``f`` and
 hence ``lam``) is an infinite error: it counts in the CDF's denominator and never under its
 curve. Synthetic labels with ``lam`` near 0 make its relative error large whatever the estimate,
-so the absolute error ``|lam - lam_true|`` is reported beside it, and so is the relative error
+so the absolute error ``|lam - lam_true|`` is reported beside it (where ``lam_true`` is 0, a
+photograph without distortion, the relative error is undefined: ``NaN``, left out of the
+percentiles and counted apart), and so is the relative error
 of ``lam / f**2`` (``lam_image``), the distortion the pixels show in width-normalized image units:
 it says whether a method sees the bending, apart from whether it knows ``f``.
 """
@@ -38,13 +40,15 @@ def errors(predictions: np.ndarray, labels: np.ndarray) -> dict[str, np.ndarray]
         relative = difference / np.abs(labels)
     out = {}
     for i, name in enumerate(PARAMETER_NAMES):
-        out[name] = np.where(np.isnan(predictions[:, i]), np.inf, relative[:, i])
+        relative_i = np.where(np.isnan(predictions[:, i]), np.inf, relative[:, i])
+        out[name] = np.where(labels[:, i] == 0, np.nan, relative_i)  # undefined: no true value
     out["lam_abs"] = np.where(np.isnan(predictions[:, 3]), np.inf, difference[:, 3])
     with np.errstate(divide="ignore", invalid="ignore"):
         predicted_image = lam_image(predictions[:, 3], predictions[:, 0])
         true_image = lam_image(labels[:, 3], labels[:, 0])
         relative_image = np.abs(predicted_image - true_image) / np.abs(true_image)
-    out["lam_image"] = np.where(np.isnan(predicted_image), np.inf, relative_image)
+    relative_image = np.where(np.isnan(predicted_image), np.inf, relative_image)
+    out["lam_image"] = np.where(true_image == 0, np.nan, relative_image)
     return out
 
 
@@ -54,6 +58,8 @@ def summarize(per_image: dict[str, np.ndarray]) -> dict[str, dict]:
     summary = {}
     for name in REPORTED:
         values = np.asarray(per_image[name], np.float64)
+        undefined = np.isnan(values)
+        values = values[~undefined]
         row = {}
         for q in PERCENTILES:
             # 'lower' keeps an order statistic, so a percentile inside the failures is infinite.
@@ -61,6 +67,7 @@ def summarize(per_image: dict[str, np.ndarray]) -> dict[str, dict]:
             row[f"p{q}"] = value if np.isfinite(value) else None
         row["failures"] = int(np.sum(~np.isfinite(values)))
         row["n"] = int(len(values))
+        row["undefined"] = int(undefined.sum())
         summary[name] = row
     return summary
 
@@ -87,5 +94,6 @@ def cdf(values: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``(sorted finite errors, fraction of all images at or below each)``: the empirical CDF,
     whose top is the fraction of images with an estimate."""
     values = np.asarray(values, np.float64)
+    values = values[~np.isnan(values)]  # undefined errors are not images of this curve
     finite = np.sort(values[np.isfinite(values)])
     return finite, np.arange(1, len(finite) + 1) / max(len(values), 1)

@@ -41,6 +41,7 @@ class CalibrationConfig:
     cache_dir: str | None = None  # streets pool (None: the training cache, $JAXCAL_CACHE/streets)
     synthetic: bool = True
     kitti: str | None = None
+    photos: str | None = None  # a calibrated folder (python -m experiments.calibration.middlebury)
     kitti_every: int = 10
     kitti_max_frames: int | None = None
     batch: int = 8
@@ -73,8 +74,10 @@ def check_config(config: CalibrationConfig) -> CalibrationConfig:
     check_positive_int(config.source_render_scale, "source_render_scale")
     if config.focal_range is not None and not 0 < config.focal_range[0] < config.focal_range[1]:
         raise ValueError(f"focal_range must be 0 < low < high, got {config.focal_range}")
-    if not config.synthetic and not config.kitti:
-        raise ValueError("nothing to evaluate: the synthetic set is off and no --kitti DIR given")
+    if not (config.synthetic or config.kitti or config.photos):
+        raise ValueError(
+            "nothing to evaluate: the synthetic set is off and no --kitti DIR or --photos DIR given"
+        )
     return config
 
 
@@ -191,6 +194,8 @@ def run(config: CalibrationConfig, out: Path, argv: list[str], *, synthetic_sour
             config.kitti, every=config.kitti_every, max_frames=config.kitti_max_frames
         )
         test_sets["kitti"] = evaluate(kitti, networks, config)
+    if config.photos:
+        test_sets["photos"] = evaluate(data.photos_test_set(config.photos), networks, config)
     results = {
         "version": 1,
         "command": "python -m experiments.calibration " + " ".join(argv),
@@ -227,7 +232,12 @@ def parse_args(argv):
     )
     parser.add_argument("--kitti-every", type=int, default=None, help="every N-th frame (10)")
     parser.add_argument("--kitti-max-frames", type=int, default=None)
-    parser.add_argument("--no-synthetic", action="store_true", help="KITTI only")
+    parser.add_argument(
+        "--photos", default=None, metavar="DIR",
+        help="also evaluate on a calibrated folder of photographs "
+        "(python -m experiments.calibration.middlebury writes one)",
+    )  # fmt: skip
+    parser.add_argument("--no-synthetic", action="store_true", help="KITTI / photos only")
     parser.add_argument("--scenes", type=int, default=None, help="test-split scenes (50)")
     parser.add_argument("--views", type=int, default=None, help="views per scene (2)")
     parser.add_argument("--variants", type=int, default=None, help="cameras per view (5)")
@@ -259,7 +269,10 @@ def parse_args(argv):
 
 def config_from_args(args) -> CalibrationConfig:
     config = CalibrationConfig(
-        checkpoints=tuple(args.checkpoint), kitti=args.kitti, synthetic=not args.no_synthetic
+        checkpoints=tuple(args.checkpoint),
+        kitti=args.kitti,
+        photos=args.photos,
+        synthetic=not args.no_synthetic,
     )
     if args.quick:
         config = quick(config)
