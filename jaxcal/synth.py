@@ -331,7 +331,6 @@ def synthesize(
         raise ValueError(f"synthesize: ranges must be SynthesisRanges, got {type(ranges).__name__}")
     check_positive_int(variants, "synthesize: variants")
     check_positive_int(supersample, "synthesize: supersample")
-    check_camera_draw(draw, ranges)
     warp_hw = (out_hw[0] * supersample, out_hw[1] * supersample)
     batch, src_h, src_w = images.shape[:3]
     if K_src.ndim == 3 and K_src.shape[0] != batch:

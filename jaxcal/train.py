@@ -81,7 +81,7 @@ from jaxcal.configs import (
 )
 from jaxcal.data import loader
 from jaxcal.data.loader import InMemoryDataSource
-from jaxcal.synth import SynthesisRanges, centred_intrinsics, random_mirror
+from jaxcal.synth import CAMERA_DRAWS, SynthesisRanges, centred_intrinsics, random_mirror
 
 PARAMETER_NAMES = ("cx", "cy", "f", "lam")
 DATA_AXIS = "data"
@@ -951,7 +951,7 @@ def parse_args(argv=None) -> argparse.Namespace:
     )
     parser.add_argument(
         "--camera-draw",
-        choices=("lam_first", "f_first"),
+        choices=CAMERA_DRAWS,
         help="which of lam and f the synthetic cameras draw uniformly first (default: lam_first)",
     )
     parser.add_argument(

@@ -71,7 +71,7 @@ def distorted(image: np.ndarray, K: np.ndarray, lam: float):
 def _entry(path: str, hw, camera) -> dict:
     f, cx, cy, lam = (float(getattr(camera, n)) for n in ("f", "cx", "cy", "lam"))
     height, width = hw
-    K = [[f * width, 0.0, cx * width], [0.0, f * width, cy * height], [0.0, 0.0, 1.0]]
+    K = np.asarray(camera.K(hw), np.float64).tolist()
     return {"path": path, "width": width, "height": height, "f": f, "cx": cx, "cy": cy,
             "lam": lam, "K": K}  # fmt: skip
 
