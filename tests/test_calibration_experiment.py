@@ -245,6 +245,25 @@ def test_mirror_flag_loads_mirror_averaging_networks(checkpoint):
     assert mirrored.predictor.mirror and mirrored.describe()["mirror"] is True
 
 
+def test_split_flag_draws_the_synthetic_set_from_that_splits_scenes(monkeypatch):
+    assert calibration.config_from_args(calibration.parse_args([])).split == "test"
+    config = calibration.config_from_args(calibration.parse_args(["--split", "train"]))
+    assert config.split == "train"
+    requested = []
+
+    def make_source(spec, **options):  # the streets source's stand-in: records what is asked
+        requested.append(options)
+        return LineSource(1)
+
+    monkeypatch.setattr("jaxcal.data.make_source", make_source)
+    test_set = data.synthetic_test_set(
+        n_scenes=1, views_per_scene=1, variants=1, out_hw=OUT_HW, source_hw=SOURCE_HW,
+        split="train",
+    )  # fmt: skip
+    assert [options["split"] for options in requested] == ["train"]
+    assert test_set.info["split"] == "train" and len(test_set.labels) == 1
+
+
 def test_predictions_pad_the_last_batch_and_keep_the_order(loaded):
     predictor = loaded["deepsup"].predictor
     images = np.stack([cv2.resize(i, OUT_HW[::-1]) for i in LineSource(3).images])

@@ -1,6 +1,7 @@
 """Training: exact resume, overfitting one batch, 2 devices == 1 device, signals, the CLI."""
 
 import dataclasses
+import functools
 import json
 import os
 import signal
@@ -122,24 +123,46 @@ def test_config_round_trips_through_json_with_its_augmentation():
     assert config_from_dict({"preset": "old"}).augment == AugmentConfig.none()
 
 
-def test_augmentation_and_camera_draw_are_applied_in_the_train_step():
-    # The same step (same sources, same key) with and without augmentation, and with the
-    # cameras drawn f first.
-    mesh = train.make_mesh()
+def test_augmentation_and_camera_draw_are_applied_to_the_training_images():
+    # The same sources and key with and without augmentation, and with the cameras drawn f
+    # first: augmentation changes the pixels only, the draw changes the cameras.
     source = TextureSource(2)
-    batch = train.global_batch(
-        {"image": np.stack([source[i]["image"] for i in range(2)]), "K": np.stack([source.K] * 2)},
-        mesh,
-    )
-    losses = []
-    variants = [(AugmentConfig.none(), "lam_first"), (AugmentConfig(), "lam_first")]
-    for augment, draw in [*variants, (AugmentConfig.none(), "f_first")]:
+    batch = {"image": np.stack([source[i]["image"] for i in range(2)]), "K": np.stack([source.K] * 2)}
+    key = jax.random.key(3)
+    outputs = {}
+    for name, augment, draw in [
+        ("plain", AugmentConfig.none(), "lam_first"),
+        ("augmented", AugmentConfig(), "lam_first"),
+        ("f_first", AugmentConfig.none(), "f_first"),
+    ]:
         config = dataclasses.replace(CONFIG, augment=augment, camera_draw=draw)
-        graphdef, _, state = train.create_train_state(config, key=jax.random.key(0), total_steps=4)
-        step = train.jit_train_step(graphdef, config, 4, mesh)
-        _, metrics = step(jax.device_put(state, train.replicated(mesh)), batch)
-        losses.append(float(metrics["loss"]))
-    assert np.all(np.isfinite(losses)) and len(set(losses)) == 3
+        images, labels = jax.jit(train.training_images, static_argnums=2)(key, batch, config)
+        outputs[name] = np.asarray(images), {n: np.asarray(v) for n, v in labels.items()}
+    plain, augmented, f_first = outputs["plain"], outputs["augmented"], outputs["f_first"]
+    assert np.all(np.isfinite(augmented[0])) and np.abs(augmented[0] - plain[0]).mean() > 0.02
+    for name in train.PARAMETER_NAMES:
+        np.testing.assert_array_equal(augmented[1][name], plain[1][name])
+    assert not np.allclose(f_first[1]["f"], plain[1]["f"])
+
+
+def test_the_train_step_trains_on_training_images(monkeypatch):
+    # Tracing the step (no compilation) shows which images it trains on: training_images'
+    # for this step's key and the run's config.
+    seen, training_images = [], train.training_images
+
+    def recording_training_images(step_key, batch, config):
+        seen.append(config)
+        return training_images(step_key, batch, config)
+
+    monkeypatch.setattr(train, "training_images", recording_training_images)
+    config = dataclasses.replace(CONFIG, camera_draw="f_first")
+    graphdef, _, state = train.create_train_state(config, key=jax.random.key(0), total_steps=4)
+    tx = train.make_optimizer(config, 4)
+    source = TextureSource(2)
+    batch = {"image": np.stack([source[i]["image"] for i in range(2)]), "K": np.stack([source.K] * 2)}
+    step = functools.partial(train.train_step, graphdef=graphdef, tx=tx, config=config)
+    _, metrics = jax.eval_shape(step, state, batch)
+    assert seen == [config] and metrics["loss"].shape == ()
 
 
 def test_jaxcal_init_starts_from_the_trained_network(tmp_path):

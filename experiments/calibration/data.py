@@ -75,8 +75,11 @@ def synthetic_test_set(
     source=None,
     batch_sources: int = 4,
     supersample: int = 1,
+    split: str = "test",
 ) -> TestSet:
-    """``n_scenes x views_per_scene`` test-split views, ``variants`` random cameras each.
+    """``n_scenes x views_per_scene`` test-split views, ``variants`` random cameras each
+    (``split="train"``: the first training scenes instead, to measure how much of the error is
+    scenes the network never saw).
 
     ``source_focal`` renders the street views with that normalized focal length (a wider lens
     than the default KITTI-like one, as the ``cpu`` training preset does); ``source_render_scale``
@@ -100,7 +103,7 @@ def synthetic_test_set(
         options = {} if source_focal is None else {"K": centred_intrinsics(source_hw, source_focal)}
         source = make_source(
             spec,
-            split="test",
+            split=split,
             size=source_hw,
             n_scenes=n_scenes,
             views_per_scene=views_per_scene,
@@ -132,7 +135,7 @@ def synthetic_test_set(
         labels.append(_labels(cameras)[:keep])
     info = {
         "kind": "synthetic",
-        "split": "test",
+        "split": split,
         "sources": len(source),
         "source": repr(source),
         "variants": variants,

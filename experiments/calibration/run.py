@@ -35,6 +35,7 @@ class CalibrationConfig:
     source_render_scale: int = 1  # rendered this much larger, area-averaged down
     focal_range: tuple[float, float] | None = None  # the cameras' f (None: the paper's range)
     seed: int = 0
+    split: str = "test"  # the street scenes of the synthetic set ("train": scenes trained on)
     methods: tuple[str, ...] = methods.METHODS
     checkpoints: tuple[str, ...] = ()
     mirror: bool = False  # average each network prediction with the mirrored image's
@@ -184,6 +185,7 @@ def run(config: CalibrationConfig, out: Path, argv: list[str], *, synthetic_sour
             source_render_scale=config.source_render_scale,
             focal_range=config.focal_range,
             seed=config.seed,
+            split=config.split,
             cache_dir=config.cache_dir or str(streets_cache_dir()),
             source=synthetic_source,
         )
@@ -238,10 +240,15 @@ def parse_args(argv):
         "(python -m experiments.calibration.middlebury writes one)",
     )  # fmt: skip
     parser.add_argument("--no-synthetic", action="store_true", help="KITTI / photos only")
-    parser.add_argument("--scenes", type=int, default=None, help="test-split scenes (50)")
+    parser.add_argument("--scenes", type=int, default=None, help="scenes of --split (50)")
     parser.add_argument("--views", type=int, default=None, help="views per scene (2)")
     parser.add_argument("--variants", type=int, default=None, help="cameras per view (5)")
     parser.add_argument("--seed", type=int, default=None, help="synthesis seed (0)")
+    parser.add_argument(
+        "--split", default=None, choices=("test", "val", "train"),
+        help="street scenes of the synthetic set (test); train: the first training scenes, "
+        "to measure the gap to scenes never seen",
+    )  # fmt: skip
     parser.add_argument(
         "--source-hw", type=int, nargs=2, default=None, metavar=("H", "W"),
         help="rendered test views (375 1242)",
@@ -283,6 +290,7 @@ def config_from_args(args) -> CalibrationConfig:
         "views_per_scene": args.views,
         "variants": args.variants,
         "seed": args.seed,
+        "split": args.split,
         "source_hw": None if args.source_hw is None else tuple(args.source_hw),
         "source_focal": args.source_focal,
         "source_render_scale": args.source_render_scale,
