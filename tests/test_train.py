@@ -63,6 +63,13 @@ class TextureSource:
         return f"TextureSource(n={self.n}, hw={self.hw}, seed={self.seed})"
 
 
+def _texture_batch(n=2):
+    """The first ``n`` TextureSource records as one host batch ``{"image", "K"}``."""
+    source = TextureSource(n)
+    images = np.stack([source[i]["image"] for i in range(n)])
+    return {"image": images, "K": np.stack([source.K] * n)}
+
+
 def _run(workdir, config=CONFIG, **kwargs):
     return train.train_and_evaluate(
         config,
@@ -126,8 +133,7 @@ def test_config_round_trips_through_json_with_its_augmentation():
 def test_augmentation_and_camera_draw_are_applied_to_the_training_images():
     # The same sources and key with and without augmentation, and with the cameras drawn f
     # first: augmentation changes the pixels only, the draw changes the cameras.
-    source = TextureSource(2)
-    batch = {"image": np.stack([source[i]["image"] for i in range(2)]), "K": np.stack([source.K] * 2)}
+    batch = _texture_batch()
     key = jax.random.key(3)
     outputs = {}
     for name, augment, draw in [
@@ -158,8 +164,7 @@ def test_the_train_step_trains_on_training_images(monkeypatch):
     config = dataclasses.replace(CONFIG, camera_draw="f_first")
     graphdef, _, state = train.create_train_state(config, key=jax.random.key(0), total_steps=4)
     tx = train.make_optimizer(config, 4)
-    source = TextureSource(2)
-    batch = {"image": np.stack([source[i]["image"] for i in range(2)]), "K": np.stack([source.K] * 2)}
+    batch = _texture_batch()
     step = functools.partial(train.train_step, graphdef=graphdef, tx=tx, config=config)
     _, metrics = jax.eval_shape(step, state, batch)
     assert seen == [config] and metrics["loss"].shape == ()
@@ -184,11 +189,7 @@ def test_a_fixed_batch_is_overfit():
     # The same step number draws the same cameras: repeating it must drive the loss down.
     mesh = train.make_mesh()
     graphdef, _, state = train.create_train_state(CONFIG, key=jax.random.key(0), total_steps=4)
-    source = TextureSource(2)
-    batch = train.global_batch(
-        {"image": np.stack([source[i]["image"] for i in range(2)]), "K": np.stack([source.K] * 2)},
-        mesh,
-    )
+    batch = train.global_batch(_texture_batch(), mesh)
     step = train.jit_train_step(graphdef, CONFIG, 4, mesh)
     state = jax.device_put(state, train.replicated(mesh))
     losses = []
@@ -267,11 +268,7 @@ def test_torchvision_init_loads_the_backbone(tmp_path):
 
 def _two_steps(mesh):
     """Two steps of CONFIG on a fixed batch of two sources, on ``mesh``; host numpy results."""
-    source = TextureSource(2)
-    batch = {
-        "image": np.stack([source[i]["image"] for i in range(2)]),
-        "K": np.stack([source.K] * 2),
-    }
+    batch = _texture_batch()
     graphdef, _, state = train.create_train_state(CONFIG, key=jax.random.key(0), total_steps=4)
     state = jax.device_put(state, train.replicated(mesh))
     step = train.jit_train_step(graphdef, CONFIG, 4, mesh)
@@ -443,11 +440,7 @@ def test_supersampled_training_images_are_the_box_filtered_warp():
 
 
 def test_mirrored_training_images_carry_their_mirrored_principal_point():
-    source = TextureSource(2)
-    batch = {
-        "image": np.stack([source[i]["image"] for i in range(2)]),
-        "K": np.stack([source.K] * 2),
-    }
+    batch = _texture_batch()
     plain = dataclasses.replace(CONFIG, augment=AugmentConfig.none())
     key = jax.random.key(4)
     images, labels = train.training_images(key, batch, plain)
