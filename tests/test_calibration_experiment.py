@@ -178,7 +178,9 @@ def test_street_views_at_the_source_focal(tmp_path):
         source_focal=SOURCE_F,
         cache_dir=str(tmp_path),
     )
-    view = StreetsSource("test", size=SOURCE_HW, n_scenes=1, views_per_scene=1, K=K)[0]
+    view = StreetsSource(  # the set's own cached view, not a second render
+        "test", size=SOURCE_HW, n_scenes=1, views_per_scene=1, K=K, cache_dir=tmp_path
+    )[0]
     np.testing.assert_allclose(view["K"], K, rtol=1e-6)
     assert test_set.info["source_focal"] == SOURCE_F
     for index in range(2):
