@@ -224,6 +224,8 @@ def run(config: CalibrationConfig, out: Path, argv: list[str], *, synthetic_sour
 
 
 def parse_args(argv):
+    from jaxcal.data.streets import SPLIT_SEEDS
+
     parser = experiment_parser(
         "python -m experiments.calibration",
         "Calibration accuracy of DeepSup, MultiTask and the hand-crafted baseline: CDFs of "
@@ -245,7 +247,7 @@ def parse_args(argv):
     parser.add_argument("--variants", type=int, default=None, help="cameras per view (5)")
     parser.add_argument("--seed", type=int, default=None, help="synthesis seed (0)")
     parser.add_argument(
-        "--split", default=None, choices=("test", "val", "train"),
+        "--split", default=None, choices=tuple(SPLIT_SEEDS),
         help="street scenes of the synthetic set (test); train: the first training scenes, "
         "to measure the gap to scenes never seen",
     )  # fmt: skip
