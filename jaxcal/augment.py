@@ -10,12 +10,13 @@ and applies them in the order a camera does:
    an offset per image), gamma, a slight additive colour cast;
 3. sensor: Gaussian read noise plus signal-dependent shot noise, blotchy chroma noise,
    quantization to 8 bits;
-4. compression: JPEG-like 8x8 block DCT on YCbCr (4:2:0 chroma), quantized with the standard
+4. processing: unsharp masking, as a camera's image processor sharpens (off by default);
+5. compression: JPEG-like 8x8 block DCT on YCbCr (4:2:0 chroma), quantized with the standard
    tables scaled by a random quality, decoded.
 
 **Geometry stays true.** The labels are the camera of the image, so no transform may move image
-content. The blur kernels are symmetric about their centre (the centroid of a blurred edge's
-gradient does not move); vignetting is a smooth radial gain (it scales intensities, it moves
+content. The blur and sharpening kernels are symmetric about their centre (the centroid of an
+edge's gradient does not move); vignetting is a smooth radial gain (it scales intensities, it moves
 nothing); the JPEG grid is the image's own pixel grid. Chromatic aberration is left out on
 purpose: lateral aberration is a per-channel radial magnification, i.e. a distortion cue of its
 own that would disagree with the ``lam`` label. Motion blur is a centred line kernel of at most
@@ -49,6 +50,7 @@ from jaxcal.warp import UINT8_TO_UNIT, check_image
 # Gaussian is truncated at 3 sigma).
 MAX_BLUR_SIGMA_PX = 3.0
 MAX_MOTION_BLUR_PX = 4.0
+MAX_SHARPEN = 4.0
 
 # ITU-R BT.601 luma weights: JPEG's (JFIF) YCbCr and the grey of the saturation blend.
 LUMA = np.array([0.299, 0.587, 0.114], np.float64)
@@ -140,6 +142,10 @@ class AugmentConfig:
       ``[0, s]``, at most ``MAX_MOTION_BLUR_PX``;
     - ``vignette`` s: the gain at the farthest corner in ``[1 - s, 1]`` (a ``cos^4``-like
       ``1 / (1 + a rho^2)^2`` falloff);
+    - ``sharpen`` s: unsharp-mask amount in ``[0, s]`` (``image + amount (image - blurred)``,
+      at most ``MAX_SHARPEN``) with a Gaussian of ``sharpen_sigma`` pixels. A rendering shrunk
+      little to the network's input is softer than one shrunk much, which ties sharpness to
+      ``f`` in synthetic data; photographs come sharpened by the camera to varying degrees.
     - ``jpeg_quality`` (low, high): integer libjpeg quality; ``jpeg_chroma_subsampling`` 4:2:0
       (OpenCV's and most cameras' default) or 4:4:4.
 
@@ -173,6 +179,10 @@ class AugmentConfig:
     motion_blur: float = 2.0
     p_vignette: float = 0.4
     vignette: float = 0.3
+    # Off unless asked for: configs stored before it existed must draw what they drew.
+    p_sharpen: float = 0.0
+    sharpen: float = 1.5
+    sharpen_sigma: float = 1.0
     p_jpeg: float = 0.5
     jpeg_quality: tuple[int, int] = (40, 95)
     jpeg_chroma_subsampling: bool = True
@@ -197,6 +207,7 @@ class AugmentConfig:
             "chroma_noise": 0.5,
             "motion_blur": MAX_MOTION_BLUR_PX,
             "vignette": 0.95,
+            "sharpen": MAX_SHARPEN,
         }
         for name, limit in limits.items():
             value = getattr(self, name)
@@ -207,6 +218,14 @@ class AugmentConfig:
             raise ValueError(
                 f"AugmentConfig.blur_sigma must satisfy 0 <= low <= high <= {MAX_BLUR_SIGMA_PX}, "
                 f"got {self.blur_sigma!r}"
+            )
+        if not (
+            isinstance(self.sharpen_sigma, int | float)
+            and 0.0 < self.sharpen_sigma <= MAX_BLUR_SIGMA_PX
+        ):
+            raise ValueError(
+                f"AugmentConfig.sharpen_sigma must be in (0, {MAX_BLUR_SIGMA_PX}], "
+                f"got {self.sharpen_sigma!r}"
             )
         low, high = _interval(self, "jpeg_quality", int)
         if not 1 <= low <= high <= 100:
@@ -290,6 +309,13 @@ def gaussian_blur(planes, sigma, *, radius: int):
     centroid of an edge's gradient does not move."""
     weights = gaussian_kernel(sigma, radius)
     return _shifted_sum(_shifted_sum(planes, weights, 1), weights, 2)
+
+
+def unsharp_mask(planes, amount, sigma, *, radius: int):
+    """``planes + amount (planes - gaussian_blur(planes, sigma))`` (traced ``amount`` and
+    ``sigma``, static ``radius``): high frequencies boosted by ``1 + amount``, a constant image
+    unchanged, nothing moved (the kernel is symmetric). Not clipped."""
+    return planes + amount * (planes - gaussian_blur(planes, sigma, radius=radius))
 
 
 def motion_blur_radius(max_length: float) -> int:
@@ -536,6 +562,11 @@ _SLOT_COUNTS = {
     "quantize": 1,
     "jpeg": 2,  # apply, quality
 }
+# Transforms added after networks were trained with this module draw from a stream of their own
+# (the key folded with 1), so that a stored config draws the same values it always did.
+_ADDED_SLOT_COUNTS = {
+    "sharpen": 2,  # apply, amount
+}
 
 
 def _slot_table(counts: dict) -> tuple[dict, int]:
@@ -546,14 +577,19 @@ def _slot_table(counts: dict) -> tuple[dict, int]:
     return slots, start
 
 
-_SLOTS, _NUM_SLOTS = _slot_table(_SLOT_COUNTS)
+_SLOTS, _NUM_SLOTS = _slot_table({**_SLOT_COUNTS, **_ADDED_SLOT_COUNTS})
+_NUM_FIRST_SLOTS = sum(_SLOT_COUNTS.values())
 
 
 class _Draws:
     """One image's uniforms in ``[0, 1)``: ``applies(name, p)`` and ``values(name, low, high)``."""
 
     def __init__(self, key):
-        self._uniform = jax.random.uniform(key, (_NUM_SLOTS,), jnp.float32)
+        first = jax.random.uniform(key, (_NUM_FIRST_SLOTS,), jnp.float32)
+        added = jax.random.uniform(
+            jax.random.fold_in(key, 1), (_NUM_SLOTS - _NUM_FIRST_SLOTS,), jnp.float32
+        )
+        self._uniform = jnp.concatenate([first, added])
 
     def applies(self, name: str, probability: float):
         return self._uniform[_SLOTS[name].start] < probability
@@ -641,6 +677,15 @@ def _sensor(draws: _Draws, noise_keys, planes, config: AugmentConfig):
     return planes
 
 
+def _processing(draws: _Draws, planes, config: AugmentConfig):
+    if config.p_sharpen > 0:
+        amount = draws.value("sharpen", 0.0, config.sharpen)
+        radius = max(1, math.ceil(3.0 * config.sharpen_sigma))
+        sharpened = unsharp_mask(planes, amount, config.sharpen_sigma, radius=radius)
+        planes = draws.choose("sharpen", config.p_sharpen, jnp.clip(sharpened, 0.0, 1.0), planes)
+    return planes
+
+
 def _compression(draws: _Draws, planes, config: AugmentConfig):
     if config.p_jpeg > 0:
         low, high = config.jpeg_quality
@@ -664,6 +709,7 @@ def augment_image(key, image, *, config: AugmentConfig = AugmentConfig(), centre
     planes = _optics(draws, planes, config, centre)
     planes = _colour(draws, planes, config)
     planes = _sensor(draws, noise_keys, planes, config)
+    planes = _processing(draws, planes, config)
     planes = _compression(draws, planes, config)
     return jnp.moveaxis(planes, 0, -1)
 

@@ -4,7 +4,7 @@ What one step does (all inside one ``jax.jit``, the state donated):
 
     key = fold_in(run_key, step)
     images, cameras = jaxcal.synthesize(key, uint8 sources, K, out_hw, variants=...)  # on device
-    images, cameras = mirror (--mirror P) and photometric augmentation (--augment)
+    images, cameras = mirror (--mirror P) and photometric augmentation (--augment, --sharpen)
     predictions = model(images, train=True)        # DeepSup or MultiTask (jaxcal.models)
     loss = sum over (cx, cy, f, lam[, lam_image]) of mean |prediction - label| / range width
     Adam update (optax)
@@ -973,6 +973,13 @@ def parse_args(argv=None) -> argparse.Namespace:
         help="photometric domain randomization of training images (default: the preset's)",
     )
     parser.add_argument(
+        "--sharpen",
+        type=float,
+        metavar="P",
+        help="unsharp-mask this fraction of the training images (jaxcal.augment p_sharpen, on "
+        "top of --augment; default: the preset's)",
+    )
+    parser.add_argument(
         "--distributed",
         action="store_true",
         help="multi-host: jax.distributed.initialize() (cluster auto-detection, or the three "
@@ -1006,6 +1013,9 @@ def resolve_config(args: argparse.Namespace, workdir: pathlib.Path) -> TrainConf
     else:
         base = PRESETS[args.preset]
     config = dataclasses.replace(base, **overrides)
+    if args.sharpen is not None:
+        augment_config = dataclasses.replace(config.augment, p_sharpen=args.sharpen)
+        config = dataclasses.replace(config, augment=augment_config)
     if args.focal_range is not None:
         config = with_focal_range(config, *args.focal_range)
     if args.scenes is not None:

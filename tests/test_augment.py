@@ -33,6 +33,7 @@ STRONG = AugmentConfig(
     blur_sigma=(0.0, 1.0),
     motion_blur=2.0,
     vignette=0.95,
+    sharpen=aug.MAX_SHARPEN,
     jpeg_quality=(1, 100),
 )
 augment_jit = jax.jit(augment, static_argnames="config")
@@ -40,6 +41,7 @@ augment_image_jit = jax.jit(augment_image, static_argnames="config")
 # The helpers, compiled once per static argument (eager mode compiles every primitive).
 gaussian_blur = jax.jit(aug.gaussian_blur, static_argnames="radius")
 motion_blur = jax.jit(aug.motion_blur, static_argnames="radius")
+unsharp_mask = jax.jit(aug.unsharp_mask, static_argnames="radius")
 motion_blur_kernel = jax.jit(aug.motion_blur_kernel, static_argnames="radius")
 vignette_gain = jax.jit(aug.vignette_gain, static_argnums=0)
 hash_normal = jax.jit(aug.hash_normal, static_argnums=1)
@@ -184,6 +186,9 @@ def test_bad_input_raises_a_clear_error(images):
         {"jpeg_quality": (0, 50)},
         {"jpeg_quality": (30.5, 90)},
         {"motion_blur": 9.0},
+        {"p_sharpen": -0.1},
+        {"sharpen": 5.0},
+        {"sharpen_sigma": 0.0},
     ):
         field = next(iter(bad))
         with pytest.raises(ValueError, match=f"AugmentConfig.{field}"):
@@ -204,9 +209,10 @@ def test_config_round_trips_through_json():
 
 
 def edge_centroid(row):
-    """Sub-pixel position of an edge: the centroid of the row's absolute differences (the
-    difference between columns k and k + 1 sits at k + 0.5)."""
-    gradient = np.abs(np.diff(np.asarray(row, np.float64)))
+    """Sub-pixel position of a rising edge: the centroid of the row's differences (the
+    difference between columns k and k + 1 sits at k + 0.5), signed, so that a sharpened edge's
+    overshoot lobes weigh against its step as a symmetric kernel keeps them."""
+    gradient = np.diff(np.asarray(row, np.float64))
     return float(np.sum((np.arange(gradient.size) + 0.5) * gradient) / np.sum(gradient))
 
 
@@ -232,6 +238,34 @@ def test_gaussian_blur_matches_opencv_and_keeps_edges():
         assert np.abs(np.diff(blurred, axis=0)).max() < 1e-6  # the edge stays vertical
 
 
+def test_unsharp_mask_matches_opencv_and_keeps_edges():
+    radius = 3
+    size = 2 * radius + 1
+    image = np.random.default_rng(3).random((20, 48, 3)).astype(np.float32)
+    edge = np.repeat(step_edge(hw=(20, 48))[..., None], 3, -1)
+    for amount, sigma in ((0.0, 1.0), (0.7, 1.0), (1.5, 0.8), (4.0, 1.0)):
+        ours = image_of(unsharp_mask(planes_of(image), amount, sigma, radius=radius))
+        blurred = cv2.GaussianBlur(image, (size, size), sigma, borderType=cv2.BORDER_REPLICATE)
+        reference = cv2.addWeighted(image, 1.0 + amount, blurred, -amount, 0.0)
+        np.testing.assert_allclose(ours, reference, atol=1e-5)
+        sharpened = image_of(unsharp_mask(planes_of(edge), amount, sigma, radius=radius))
+        assert abs(edge_centroid(sharpened[4, :, 0]) - 20.3) < 0.05, amount
+        if amount > 0:  # sharper: the edge's transition is steeper than before
+            assert np.abs(np.diff(sharpened[4, :, 0])).max() > np.abs(np.diff(edge[4, :, 0])).max()
+
+
+def test_default_config_draws_what_it_drew_before_sharpening_existed():
+    """Stored training configs must draw the same augmentations after transforms are added
+    (resumed runs continue exactly): the default config's output on a fixed batch and key,
+    recorded with the module as it was before ``p_sharpen``. The outputs are multiples of 1/255
+    (quantization, JPEG), so a changed draw moves the sum by far more than the tolerance."""
+    rng = np.random.default_rng(0)
+    batch = jnp.asarray(rng.random(SHAPE).astype(np.float32))
+    out = np.asarray(augment_jit(jax.random.key(7), batch), np.float64)
+    assert abs(out.sum() - 1932.4016) < 0.1
+    np.testing.assert_allclose(out[0, 3, 5], [77 / 255, 88 / 255, 86 / 255], atol=1e-6)
+
+
 def test_motion_blur_kernel_is_point_symmetric_and_keeps_edges():
     for length, angle in ((0.0, 0.3), (2.0, 0.0), (2.0, 1.1), (4.0, 2.5), (3.0, np.pi / 4)):
         radius = aug.motion_blur_radius(length)
@@ -247,7 +281,9 @@ def test_motion_blur_kernel_is_point_symmetric_and_keeps_edges():
 
 
 def test_blur_inside_augment_does_not_move_an_edge():
-    config = dataclasses.replace(AugmentConfig.none(), p_blur=1.0, p_motion_blur=1.0)
+    config = dataclasses.replace(
+        AugmentConfig.none(), p_blur=1.0, p_motion_blur=1.0, p_sharpen=1.0, sharpen=1.0
+    )
     edge = np.repeat(step_edge(hw=(16, 48))[None, ..., None], 3, -1)
     batch = jnp.asarray(np.broadcast_to(edge, (8, 16, 48, 3)))
     out = np.asarray(jax.jit(lambda k: augment(k, batch, config=config))(jax.random.key(4)))

@@ -502,6 +502,20 @@ def test_camera_draw_flag_reaches_the_train_step_but_not_validation(tmp_path):
         dataclasses.replace(CONFIG, camera_draw="f").validate()
 
 
+def test_sharpen_flag_adds_to_the_chosen_augmentation_and_survives_resume(tmp_path):
+    args = train.parse_args(["--preset", "cpu", "--sharpen", "0.5"])
+    config = train.resolve_config(args, tmp_path)
+    assert config.augment == dataclasses.replace(train.PRESETS["cpu"].augment, p_sharpen=0.5)
+    args = train.parse_args(["--preset", "smoke", "--augment", "none", "--sharpen", "1"])
+    config = train.resolve_config(args, tmp_path)
+    assert config.augment == dataclasses.replace(AugmentConfig.none(), p_sharpen=1.0)
+    (tmp_path / "config.json").write_text(json.dumps({"config": config.to_json_dict()}))
+    resumed = train.resolve_config(train.parse_args(["--resume"]), tmp_path)
+    assert resumed.augment == config.augment
+    with pytest.raises(ValueError, match="AugmentConfig.p_sharpen"):
+        train.resolve_config(train.parse_args(["--sharpen", "2"]), tmp_path)
+
+
 def test_scenes_flag_sets_the_training_split_and_its_records(tmp_path, monkeypatch):
     monkeypatch.setenv("JAXCAL_CACHE", str(tmp_path))  # pool_dir() writes the pool's key there
     args = train.parse_args(["--preset", "cpu", "--scenes", "3000"])
