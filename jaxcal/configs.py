@@ -13,6 +13,7 @@ import math
 
 from jaxcal import models
 from jaxcal.augment import AugmentConfig
+from jaxcal.synth import CAMERA_DRAWS
 
 # The paper's synthesis ranges (DESIGN.md), in the normalized convention of the output image, as
 # hashable (name, (low, high)) pairs for the frozen config.
@@ -147,8 +148,9 @@ class TrainConfig:
             raise ValueError(f"supersample must be an integer in [1, 8], got {self.supersample}")
         if not 0.0 <= self.mirror <= 1.0:
             raise ValueError(f"mirror must be a probability in [0, 1], got {self.mirror}")
-        if self.camera_draw not in ("lam_first", "f_first"):
-            raise ValueError(f"camera_draw must be lam_first or f_first, got {self.camera_draw!r}")
+        if self.camera_draw not in CAMERA_DRAWS:
+            names = " or ".join(CAMERA_DRAWS)
+            raise ValueError(f"camera_draw must be {names}, got {self.camera_draw!r}")
         if self.camera_draw == "f_first" and self.synthesis_ranges_dict()["lam"][1] > 0:
             raise ValueError("camera_draw f_first needs barrel synthesis ranges (lam <= 0)")
         for label, ranges in (("ranges", self.ranges), ("synthesis_ranges", self.synthesis_ranges)):
