@@ -13,6 +13,7 @@ import math
 
 from jaxcal import models
 from jaxcal.augment import AugmentConfig
+from jaxcal.resolution import MAX_INPUT_BLUR_PX
 from jaxcal.synth import CAMERA_DRAWS
 
 # The paper's synthesis ranges (DESIGN.md), in the normalized convention of the output image, as
@@ -59,6 +60,10 @@ class TrainConfig:
     # Warp at this multiple of image_hw and box-filter down (jaxcal.synth.synthesize): training
     # images antialiased as the predictor's area resize makes every input (1: the paper's warp).
     supersample: int = 1
+    # Blur every network input, in training, validation and at inference alike, to this total
+    # Gaussian sigma in network pixels, each by what it lacks (jaxcal.resolution): a narrow
+    # camera's magnified source and a photograph's crisp pixels then look alike (0: off).
+    input_blur: float = 0.0
     # Mirror this fraction of the training images left-right, cx following (jaxcal.synth.
     # random_mirror; the paper: none). Validation images are never mirrored.
     mirror: float = 0.0
@@ -146,6 +151,10 @@ class TrainConfig:
             )
         if not 1 <= self.supersample <= 8:
             raise ValueError(f"supersample must be an integer in [1, 8], got {self.supersample}")
+        if not 0.0 <= self.input_blur <= MAX_INPUT_BLUR_PX:
+            raise ValueError(
+                f"input_blur must be in [0, {MAX_INPUT_BLUR_PX}] pixels, got {self.input_blur}"
+            )
         if not 0.0 <= self.mirror <= 1.0:
             raise ValueError(f"mirror must be a probability in [0, 1], got {self.mirror}")
         if self.camera_draw not in CAMERA_DRAWS:

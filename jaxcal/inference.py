@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from jaxcal import compilation
+from jaxcal import compilation, resolution
 from jaxcal.camera import PARAMETER_NAMES, Camera, aspect_crop_box, mirrored_cx
 
 DEFAULT_CHECKPOINT = pathlib.Path(__file__).resolve().parent / "assets" / "model.safetensors"
@@ -100,14 +100,18 @@ def check_image_size(hw: tuple[int, int], net_hw: tuple[int, int], name: str = "
         )
 
 
-def network_input(images: jnp.ndarray, net_hw: tuple[int, int]) -> jnp.ndarray:
+def network_input(
+    images: jnp.ndarray, net_hw: tuple[int, int], *, input_blur: float = 0.0
+) -> jnp.ndarray:
     """``(B, H, W, 3)`` uint8 or float in [0, 1] -> the network's ``(B, h, w, 3)`` float32:
-    centre-crop to ``net_hw``'s aspect, then resize."""
+    centre-crop to ``net_hw``'s aspect, resize, and blur to ``input_blur`` pixels as in the
+    network's training (``TrainConfig.input_blur``, :mod:`jaxcal.resolution`)."""
     (x0, y0), (crop_h, crop_w) = aspect_crop_box(images.shape[1:3], net_hw)
     crop = images[:, y0 : y0 + crop_h, x0 : x0 + crop_w]
     if crop.dtype == jnp.uint8:
         crop = crop.astype(jnp.float32) / 255.0
-    return resize_images(crop.astype(jnp.float32), net_hw)
+    resized = resize_images(crop.astype(jnp.float32), net_hw)
+    return resolution.blur_to(resized, net_hw[1] / crop_w, input_blur)
 
 
 def mirror_averaged(model, x: jnp.ndarray) -> dict:
@@ -125,14 +129,21 @@ def mirror_averaged(model, x: jnp.ndarray) -> dict:
 
 
 def predict_cameras(
-    graphdef, state, images: jnp.ndarray, net_hw: tuple[int, int], *, mirror: bool = False
+    graphdef,
+    state,
+    images: jnp.ndarray,
+    net_hw: tuple[int, int],
+    *,
+    mirror: bool = False,
+    input_blur: float = 0.0,
 ) -> Camera:
     """The network's calibration of ``images (B, H, W, 3)``, in the images' own normalized
     convention: a :class:`Camera` with ``(B,)`` fields. ``mirror`` averages it with the
-    mirrored images' (:func:`mirror_averaged`). Pure; jit it with ``net_hw``, ``mirror``
+    mirrored images' (:func:`mirror_averaged`); ``input_blur`` is the network's training
+    config's (:func:`network_input`). Pure; jit it with ``net_hw``, ``mirror``, ``input_blur``
     static."""
     model = nnx.merge(graphdef, state)
-    x = network_input(images, net_hw)
+    x = network_input(images, net_hw, input_blur=input_blur)
     outputs = mirror_averaged(model, x) if mirror else model(x, train=False)
     at_network = Camera(*(outputs[name].astype(jnp.float32) for name in PARAMETER_NAMES))
     return at_network.from_network(images.shape[1:3], net_hw)
@@ -145,6 +156,7 @@ class Predictor:
       config: the training config dict of the checkpoint.
       checkpoint: where it was loaded from (a string).
       net_hw: the network input size ``(h, w)``.
+      input_blur: the Gaussian sigma every input is blurred to (``TrainConfig.input_blur``).
       traces: how many times the prediction has been traced (one per new input shape).
     """
 
@@ -153,13 +165,22 @@ class Predictor:
         self._mirror = bool(mirror)
         self.checkpoint = checkpoint
         self.net_hw = tuple(int(v) for v in config["image_hw"])
+        # Checkpoints from before the option blurred nothing.
+        self.input_blur = float(config.get("input_blur", 0.0))
         self._graphdef, self._state = nnx.split(model)
         self.traces = 0
         self._predict = compilation.jit(self._traced_predict)
 
     def _traced_predict(self, state, images):
         self.traces += 1  # runs only while tracing: counts compilations
-        return predict_cameras(self._graphdef, state, images, self.net_hw, mirror=self._mirror)
+        return predict_cameras(
+            self._graphdef,
+            state,
+            images,
+            self.net_hw,
+            mirror=self._mirror,
+            input_blur=self.input_blur,
+        )
 
     @property
     def mirror(self) -> bool:

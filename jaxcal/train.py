@@ -70,7 +70,7 @@ import optax
 from flax import nnx
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from jaxcal import checkpoints, compilation, models
+from jaxcal import checkpoints, compilation, models, resolution
 from jaxcal.augment import AugmentConfig, augment
 from jaxcal.configs import (
     PRESETS,
@@ -264,7 +264,19 @@ def training_images(step_key, batch: dict, config: TrainConfig):
         labels = {**labels, "cx": cx}
     if config.augment.enabled:
         images = augment(jax.random.fold_in(step_key, 1), images, config=config.augment)
-    return images, labels
+    return matched_sharpness(images, labels["f"], batch["K"], config), labels
+
+
+def matched_sharpness(images, f, source_K, config: TrainConfig):
+    """``images`` blurred to ``config.input_blur`` from each one's magnification (its ``f``
+    over its source's focal length, ``source_K (B, 3, 3)`` of the sources it was made from,
+    ``config.variants`` images each; jaxcal.resolution), as the predictor blurs every input."""
+    if not config.input_blur:
+        return images
+    variants = images.shape[0] // source_K.shape[0]
+    source_focal = jnp.repeat(source_K[:, 0, 0], variants)
+    magnification = resolution.synthesis_magnification(f, config.image_hw[1], source_focal)
+    return resolution.blur_to(images, magnification, config.input_blur)
 
 
 def train_step(state: TrainState, batch: dict, *, graphdef, tx, config: TrainConfig):
@@ -307,6 +319,7 @@ def eval_step(model_state: dict, batch: dict, key, *, graphdef, config: TrainCon
     images, labels = jax.vmap(one_source)(batch["index"], batch["image"], batch["K"])
     images = images.reshape(-1, *images.shape[2:])
     labels = jax.tree.map(lambda v: v.reshape(-1), labels)
+    images = matched_sharpness(images, labels["f"], batch["K"], config)
     model = nnx.merge(graphdef, model_state["params"], model_state["batch_stats"])
     predictions = model(images, train=False)
     return {"prediction": predictions, "label": labels}
@@ -935,6 +948,13 @@ def parse_args(argv=None) -> argparse.Namespace:
     )
     parser.add_argument(
         "--supersample", type=int, help="warp at this multiple of the input size, box-filter down"
+    )
+    parser.add_argument(
+        "--input-blur",
+        type=float,
+        metavar="SIGMA",
+        help="blur every network input to this Gaussian sigma in pixels, in training and at "
+        "inference (jaxcal.resolution; default 0: off)",
     )
     parser.add_argument(
         "--mirror",

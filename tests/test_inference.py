@@ -9,7 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxcal import checkpoints, configs, inference
+from jaxcal import checkpoints, configs, inference, resolution
 from jaxcal.camera import aspect_crop_box
 
 NET_HW = (64, 192)  # the smoke preset's network input
@@ -247,3 +247,19 @@ def test_aggregate_keeps_unknowns_unknown_and_rejects_mixed_sizes():
     assert aggregate["k_diag"] == pytest.approx(-0.1)
     with pytest.raises(ValueError, match="one size"):
         inference.aggregate_records(_records([(0.5, -0.4)]) + _records([(0.5, -0.4)], (10, 10)))
+
+
+def test_a_network_trained_on_blurred_inputs_sees_every_input_blurred_as_in_training():
+    # An image at the network's own size is not resized (magnification 1): the predictor must
+    # see exactly what jaxcal.resolution.blur_to makes of it, and a checkpoint from before the
+    # option (no input_blur in its config) blurs nothing.
+    model, config = tiny_model()
+    assert "input_blur" not in config or config["input_blur"] == 0.0
+    legacy = {k: v for k, v in config.items() if k != "input_blur"}
+    plain = inference.Predictor(model, legacy, "tiny")
+    blurring = inference.Predictor(model, {**config, "input_blur": 1.2}, "tiny")
+    assert plain.input_blur == 0.0 and blurring.input_blur == 1.2
+    image = _image(NET_HW, seed=3).astype(np.float32) / 255.0
+    blurred = resolution.blur_to(jnp.asarray(image)[None], 1.0, 1.2)
+    np.testing.assert_allclose(_fields(blurring(image)), _fields(plain(blurred)), rtol=1e-5)
+    assert abs(float(blurring(image).f[0]) - float(plain(image).f[0])) > 1e-5

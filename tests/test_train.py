@@ -12,12 +12,14 @@ import time
 
 import cv2
 import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxcal import checkpoints, train
+from jaxcal import checkpoints, resolution, train
 from jaxcal.augment import AugmentConfig
 from jaxcal.configs import TrainConfig, config_from_dict, with_focal_range
+from jaxcal.synth import centred_intrinsics
 
 # A tiny network (ResNet-34's layout at width 4, one block per stage) on 32x96 inputs: the
 # training machinery compiles in seconds.
@@ -514,6 +516,38 @@ def test_sharpen_flag_adds_to_the_chosen_augmentation_and_survives_resume(tmp_pa
     assert resumed.augment == config.augment
     with pytest.raises(ValueError, match="AugmentConfig.p_sharpen"):
         train.resolve_config(train.parse_args(["--sharpen", "2"]), tmp_path)
+
+
+def test_input_blur_flag_blurs_the_training_images_and_survives_resume(tmp_path):
+    config = train.resolve_config(
+        train.parse_args(["--preset", "smoke", "--input-blur", "1"]), tmp_path
+    )
+    assert config.input_blur == 1.0
+    (tmp_path / "config.json").write_text(json.dumps({"config": config.to_json_dict()}))
+    assert train.resolve_config(train.parse_args(["--resume"]), tmp_path).input_blur == 1.0
+    with pytest.raises(ValueError, match="input_blur must be in"):
+        train.resolve_config(train.parse_args(["--input-blur", "4"]), tmp_path)
+    # The training images are the unblurred ones through jaxcal.resolution.blur_to, each at its
+    # own magnification (f over its source's focal length).
+    rng = np.random.default_rng(0)
+    hw = config.source_hw
+    batch = {
+        "image": rng.integers(0, 256, (2, *hw, 3), dtype=np.uint8),
+        "K": np.stack([centred_intrinsics(hw, 0.5), centred_intrinsics(hw, 0.7)]).astype(
+            np.float32
+        ),
+    }
+    key = jax.random.key(3)
+    sharp_config = dataclasses.replace(config, input_blur=0.0)
+    sharp, labels = train.training_images(key, batch, sharp_config)
+    blurred, same_labels = train.training_images(key, batch, config)
+    variants = sharp.shape[0] // 2
+    focal_px = np.repeat(batch["K"][:, 0, 0], variants)
+    magnification = np.asarray(labels["f"]) * config.image_hw[1] / focal_px
+    expected = resolution.blur_to(sharp, jnp.asarray(magnification), 1.0)
+    np.testing.assert_allclose(np.asarray(blurred), np.asarray(expected), atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(same_labels["f"]), np.asarray(labels["f"]))
+    assert float(jnp.abs(blurred - sharp).max()) > 0.05
 
 
 def test_scenes_flag_sets_the_training_split_and_its_records(tmp_path, monkeypatch):
