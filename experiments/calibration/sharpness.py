@@ -17,6 +17,12 @@ Rows:
   same field of view), area-averaged to 320 x 830, warped to 320 x 960;
 - ``test 640x1660``: the same renders at their full resolution.
 
+With ``--photos DIR`` (a calibrated folder, ``python -m experiments.calibration.middlebury``),
+rows of real photographs follow, each blurred before the predictor by a Gaussian of
+:data:`PHOTO_BLURS` network pixels (scaled to the photograph's resolution): a network that
+reads ``f`` from the blur reads the same photograph as a longer lens the softer it is.
+``--sources 0`` leaves out the synthetic rows.
+
 Writes ``sharpness.json`` (and prints the table); the views come from the streets pool
 (rendered on first use).
 """
@@ -32,6 +38,8 @@ import numpy as np
 
 F_BINS = ((0.6, 0.9), (0.9, 1.2), (1.2, 1.5), (1.5, 1.8))
 NETWORK_HW = (64, 192)
+# Gaussian sigmas, in network pixels, that the photographs are blurred by (0: as taken).
+PHOTO_BLURS = (0.0, 0.35, 0.7, 1.0, 1.5, 2.0)
 
 
 def _records(split: str, hw, count: int) -> list[dict]:
@@ -84,11 +92,45 @@ def focal_errors(predictor, test_set) -> dict:
     }
 
 
-def run(checkpoint: str | None, count: int) -> dict:
-    from experiments.calibration.data import synthetic_test_set
+def blurred_photos(test_set, sigma_network_px: float):
+    """``test_set`` (photographs) with every image blurred by ``sigma_network_px`` pixels of
+    the network's input, that is by ``sigma * W / w`` of the photograph's own."""
+    import dataclasses
+
+    import cv2
+
+    if sigma_network_px == 0:
+        return test_set
+    sigma = sigma_network_px * test_set.images.shape[2] / NETWORK_HW[1]
+    images = np.stack([cv2.GaussianBlur(image, (0, 0), sigma) for image in test_set.images])
+    return dataclasses.replace(test_set, images=images)
+
+
+def photo_rows(predictor, folder) -> dict:
+    from experiments.calibration.data import photos_test_set
+
+    photos = photos_test_set(folder)
+    return {
+        f"photos, blurred {sigma} px": focal_errors(predictor, blurred_photos(photos, sigma))
+        for sigma in PHOTO_BLURS
+    }
+
+
+def run(checkpoint: str | None, count: int, photos=None) -> dict:
     from jaxcal.inference import load_predictor
 
     predictor = load_predictor(checkpoint, mirror=False)
+    results = synthetic_rows(predictor, count) if count > 0 else {}
+    if photos is not None:
+        results.update(photo_rows(predictor, photos))
+    # The shipped model by name, not by where the package happens to be installed.
+    name = checkpoint if checkpoint is not None else "the shipped model"
+    return {"checkpoint": name, "sources_per_row": count, "rows": results}
+
+
+def synthetic_rows(predictor, count: int) -> dict:
+    from experiments.calibration.data import synthetic_test_set
+
     val = _records("val", None, count)
     test = _records("test", (640, 1660), count)
     rows = {
@@ -110,9 +152,7 @@ def run(checkpoint: str | None, count: int) -> dict:
             supersample=supersample,
         )
         results[name] = focal_errors(predictor, test_set)
-    # The shipped model by name, not by where the package happens to be installed.
-    name = checkpoint if checkpoint is not None else "the shipped model"
-    return {"checkpoint": name, "sources_per_row": count, "rows": results}
+    return results
 
 
 def markdown(results: dict) -> str:
@@ -137,11 +177,14 @@ def main(argv=None) -> int:
         description="The network's focal-length bias on the same scenes made sharper or softer.",
     )
     parser.add_argument("--checkpoint", default=None, help="workdir or .safetensors (shipped)")
-    parser.add_argument("--sources", type=int, default=100, help="views per row (2 cameras each)")
+    parser.add_argument(
+        "--sources", type=int, default=100, help="views per row (2 cameras each; 0: none)"
+    )
+    parser.add_argument("--photos", default=None, metavar="DIR", help="+ blurred photographs")
     parser.add_argument("--out", type=Path, default=None, help="write sharpness.json here")
     args = parser.parse_args(sys.argv[1:] if argv is None else argv)
     try:
-        results = run(args.checkpoint, args.sources)
+        results = run(args.checkpoint, args.sources, args.photos)
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 1
