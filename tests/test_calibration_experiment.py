@@ -365,6 +365,19 @@ def test_sharpness_errors_measure_a_known_bias():
     assert table.count("\n") == 3 and "| constant |" in table
 
 
+def test_photographs_are_blurred_by_network_pixels_scaled_to_their_resolution(rng):
+    import cv2
+
+    from experiments.calibration import sharpness
+
+    images = rng.integers(0, 256, (2, 40, 384, 3), dtype=np.uint8)  # 2 photo px a network px
+    photos = data.TestSet("p", images, np.zeros((2, 4)), {})
+    assert sharpness.blurred_photos(photos, 0.0) is photos
+    blurred = sharpness.blurred_photos(photos, 0.7)
+    np.testing.assert_array_equal(blurred.images[1], cv2.GaussianBlur(images[1], (0, 0), 1.4))
+    assert blurred.labels is photos.labels
+
+
 def test_supersampled_test_set_is_the_box_filtered_larger_one():
     rng = np.random.default_rng(0)
     records = [
