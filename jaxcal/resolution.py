@@ -2,9 +2,9 @@
 
 A synthetic training image is as sharp as its source allows at the camera drawn for it: a narrow
 camera magnifies the source, so its image is softer than a wide camera's from the same source
-(about 0.66 network pixels of edge spread at ``f = 1.8`` from the ``cpu`` preset's 400 x 1040
-sources, 0.49 at ``f <= 1.1``), and a network learns "soft means narrow". A photograph resized to
-the network's input is sharper than any of them (0.36), and the network reads it as a wide camera
+(about 0.64 network pixels of edge spread at ``f = 1.8`` from the ``cpu`` preset's 400 x 1040
+sources, 0.42 at ``f = 0.5``), and a network learns "soft means narrow". A photograph resized to
+the network's input is sharper than any of them (0.35), and the network reads it as a wide camera
 (docs/synthesis.md, "Sharpness"). Blurring every input, in training and at inference, to the same
 total sigma ``T`` (``TrainConfig.input_blur``) by the amount each one lacks,
 ``sqrt(T**2 - own**2)``, leaves the sharpness no cue to take.
@@ -29,7 +29,7 @@ from jaxcal.augment import gaussian_blur
 # demosaiced pixel), in source pixels.
 SOURCE_BLUR_PX = 0.5
 # Edge spread, in output pixels, of a sharp edge resampled to the output grid when the source is
-# much finer (0.49 through the supersampled warp, 0.36 through an area resize: between the two).
+# much finer (0.42-0.49 through the supersampled warp, 0.35 through an area resize).
 RESAMPLING_BLUR_PX = 0.45
 # The largest target a config may ask for (the blur kernel's radius follows from it).
 MAX_INPUT_BLUR_PX = 3.0
