@@ -5,6 +5,7 @@ What one step does (all inside one ``jax.jit``, the state donated):
     key = fold_in(run_key, step)
     images, cameras = jaxcal.synthesize(key, uint8 sources, K, out_hw, variants=...)  # on device
     images, cameras = mirror (--mirror P) and photometric augmentation (--augment, --sharpen)
+    images = every image blurred to one sharpness (--input-blur SIGMA; jaxcal.resolution)
     predictions = model(images, train=True)        # DeepSup or MultiTask (jaxcal.models)
     loss = sum over (cx, cy, f, lam[, lam_image]) of mean |prediction - label| / range width
     Adam update (optax)
