@@ -5,9 +5,9 @@ camera magnifies the source, so its image is softer than a wide camera's from th
 (about 0.64 network pixels of edge spread at ``f = 1.8`` from the ``cpu`` preset's 400 x 1040
 sources, 0.42 at ``f = 0.5``), and a network learns "soft means narrow". A photograph resized to
 the network's input is sharper than any of them (0.35), and the network reads it as a wide camera
-(docs/synthesis.md, "Sharpness"). Blurring every input, in training and at inference, to the same
-total sigma ``T`` (``TrainConfig.input_blur``) by the amount each one lacks,
-``sqrt(T**2 - own**2)``, leaves the sharpness no cue to take.
+(docs/synthesis.md, "One sharpness for every input"). Blurring every input, in training and
+at inference, to the same total sigma ``T`` (``TrainConfig.input_blur``) by the amount each one
+lacks, ``sqrt(T**2 - own**2)``, leaves the sharpness no cue to take.
 
 ``own`` is the blur an image already carries, modelled as the quadrature sum of a floor (what
 resampling to the network's grid leaves, :data:`RESAMPLING_BLUR_PX`) and the source's own pixel
@@ -57,7 +57,7 @@ def blur_to(images, magnification, target: float):
     ``magnification`` (a scalar or ``(B,)``); ``target = 0`` returns them unchanged."""
     if target <= 0:
         return images
-    if not 0 < target <= MAX_INPUT_BLUR_PX:
+    if target > MAX_INPUT_BLUR_PX:
         raise ValueError(f"input blur must be in (0, {MAX_INPUT_BLUR_PX}] pixels, got {target}")
     sigmas = jnp.broadcast_to(matching_sigma(target, magnification), images.shape[:1])
     radius = blur_radius(target)

@@ -270,8 +270,9 @@ def training_images(step_key, batch: dict, config: TrainConfig):
 
 def matched_sharpness(images, f, source_K, config: TrainConfig):
     """``images`` blurred to ``config.input_blur`` from each one's magnification (its ``f``
-    over its source's focal length, ``source_K (B, 3, 3)`` of the sources it was made from,
-    ``config.variants`` images each; jaxcal.resolution), as the predictor blurs every input."""
+    over its source's focal length; ``source_K (B, 3, 3)`` of the sources, each the source of
+    the same number of consecutive images; jaxcal.resolution), as the predictor blurs every
+    input."""
     if not config.input_blur:
         return images
     variants = images.shape[0] // source_K.shape[0]
