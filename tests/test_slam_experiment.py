@@ -308,7 +308,12 @@ def test_every_available_method_was_mapped_with_its_camera(quick_run):
     assert refined["method"]["colmap_camera"] == deepsup["method"]["colmap_camera"]
     assert run["camera_params"][0] != pytest.approx(refined["method"]["colmap_camera"]["params"][0])
     # Refined, then mapped again with the camera the refinement converged to, held fixed.
-    for key, start in (("deepsup_remapped", deepsup), ("colmap_selfcal_remapped", selfcal)):
+    for key, start in (
+        ("deepsup_remapped", deepsup),
+        ("colmap_selfcal_remapped", selfcal),
+        ("deepsup_remapped_fk", deepsup),
+        ("colmap_selfcal_remapped_fk", selfcal),
+    ):
         row = rows[key]
         assert row["method"]["remapped_fixed"] and row["method"]["refined_by_colmap"]
         assert row["method"]["colmap_camera"] == start["method"]["colmap_camera"]
@@ -320,19 +325,26 @@ def test_every_available_method_was_mapped_with_its_camera(quick_run):
         )
         np.testing.assert_allclose(run["camera_params"], first["camera_params"])
         assert run["seconds"] > first["seconds"]
-        # The first pass refined the principal point as well.
+        # The (f, c, k) rows' first pass refined the principal point as well; the (f, k) rows'
+        # kept it.
         start_c = start["method"]["colmap_camera"]["params"][1:3]
-        assert not np.allclose(first["camera_params"][1:3], start_c)
+        if key.endswith("_fk"):
+            assert not row["method"]["principal_point_refined"]
+            np.testing.assert_array_equal(first["camera_params"][1:3], start_c)
+        else:
+            assert row["method"]["principal_point_refined"]
+            assert not np.allclose(first["camera_params"][1:3], start_c)
     assert rows["deepsup"]["runs"][0]["first_pass"] is None
     assert rows["multitask"]["runs"] == [] and not rows["multitask"]["method"]["available"]
     assert results["verdict"]["multitask"] == {"available": False}
-    for key in ("deepsup", "deepsup_refined", "deepsup_remapped"):
+    for key in ("deepsup", "deepsup_refined", "deepsup_remapped", "deepsup_remapped_fk"):
         assert set(results["verdict"][key]["ahead_of"]) == set(methods.PEER_METHODS)
 
 
-def test_a_remapped_camera_must_be_refined_first():
+@pytest.mark.parametrize("flag", ["remap", "refine_principal_point"])
+def test_a_remapped_camera_must_be_refined_first(flag):
     with pytest.raises(ValueError, match="needs refine"):
-        colmap.CameraSpec("SIMPLE_DIVISION", (300.0, 310.0, 94.0, -0.4), remap=True)
+        colmap.CameraSpec("SIMPLE_DIVISION", (300.0, 310.0, 94.0, -0.4), **{flag: True})
 
 
 def test_command_line_rejects_a_distortion_outside_the_paper_range(tmp_path, capsys):

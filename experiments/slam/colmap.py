@@ -12,7 +12,7 @@ What depends on the calibration and what does not:
   ``ba_refine_extra_params``, ``ba_refine_principal_point`` and the absolute-pose refinements all
   off), or refined from the default guess for COLMAP's own self-calibration (focal length and
   ``k``; the principal point stays fixed, COLMAP's default), or, for a ``remap`` row, refined
-  in all of ``f``, ``c`` and ``k`` and then mapped again with the result fixed. Runs differ by
+  (``f`` and ``k``, or ``f``, ``c`` and ``k``) and then mapped again with the result fixed. Runs differ by
   the mapper's random seed (initial-pair and registration RANSAC); each seed is deterministic.
 
 Cameras are COLMAP ``SIMPLE_DIVISION`` (``f, cx, cy, k``: jaxcal's model and units, see
@@ -55,13 +55,14 @@ class CameraSpec:
     """A COLMAP camera for every frame: ``model``, ``params`` in COLMAP's pixels, whether the
     mapper refines the focal length and ``k`` (COLMAP's self-calibration), and whether the
     sequence is then mapped again from scratch with the camera that refinement converged to,
-    fixed (``remap``; see :func:`remap_with_refined_camera`); a ``remap`` row's first pass
-    refines the principal point as well."""
+    fixed (``remap``; see :func:`remap_with_refined_camera`), and whether the refinement takes
+    in the principal point as well (``refine_principal_point``)."""
 
     model: str
     params: tuple[float, ...]
     refine: bool = False
     remap: bool = False
+    refine_principal_point: bool = False
 
     def __post_init__(self):
         if self.model not in CAMERA_MODELS:
@@ -71,6 +72,8 @@ class CameraSpec:
             raise ValueError(f"{self.model} needs {expected} finite parameters, got {self.params}")
         if self.remap and not self.refine:
             raise ValueError("remap maps again with the refined camera: it needs refine")
+        if self.refine_principal_point and not self.refine:
+            raise ValueError("refine_principal_point is a part of the refinement: it needs refine")
 
 
 def load_pycolmap():
@@ -223,10 +226,9 @@ def mapper_options(spec: CameraSpec, seed: int, options: ColmapOptions):
     mapping.extract_colors = False
     mapping.ba_refine_focal_length = spec.refine
     mapping.ba_refine_extra_params = spec.refine
-    # A remapped row's first pass is a full self-calibration: the principal point too (COLMAP
-    # keeps it by default, as it is poorly constrained in general; a long drive with turns
-    # constrains it, and a fixed wrong one is what the second pass would otherwise inherit).
-    mapping.ba_refine_principal_point = spec.remap
+    # COLMAP keeps the principal point by default, as it is poorly constrained in general; a
+    # full self-calibration refines it too (a long drive with turns may constrain it).
+    mapping.ba_refine_principal_point = spec.refine_principal_point
     mapping.mapper.abs_pose_refine_focal_length = spec.refine
     mapping.mapper.abs_pose_refine_extra_params = spec.refine
     mapping.ba_global_frames_ratio = options.ba_global_frames_ratio
@@ -303,7 +305,7 @@ def remap_with_refined_camera(job: dict, first: dict) -> dict:
     }
     if first["camera_params"] is None:
         return first | {"first_pass": first_pass}
-    spec = CameraSpec(job["spec"].model, tuple(first["camera_params"]))
+    spec = CameraSpec(job["spec"].model, tuple(first["camera_params"]))  # fixed
     db_path = Path(job["db_path"]).with_name(f"{job['method']}_{job['run']}_fixed.db")
     out_dir = Path(job["out_dir"]).with_name(Path(job["out_dir"]).name + "_fixed")
     verification = verify_for_method(

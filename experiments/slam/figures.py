@@ -15,10 +15,12 @@ COLOURS = {
     "multitask": "tab:cyan",
     "deepsup_refined": "tab:olive",
     "deepsup_remapped": "tab:gray",
+    "deepsup_remapped_fk": "tab:brown",
     "handcrafted": "tab:orange",
     "ground_truth": "tab:green",
     "colmap_selfcal": "tab:red",
     "colmap_selfcal_remapped": "tab:pink",
+    "colmap_selfcal_remapped_fk": "gold",
     "uncalibrated": "tab:purple",
 }
 

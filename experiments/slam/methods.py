@@ -10,6 +10,8 @@
   that refinement converged to, fixed
   (:func:`experiments.slam.colmap.remap_with_refined_camera`): calibration by the network and
   bundle adjustment, then the paper's fixed-camera mapping with that calibration.
+- ``deepsup_remapped_fk``: the same two passes, but the first refines ``f`` and ``k`` only, as
+  ``deepsup_refined`` does: the principal point stays the network's.
 - ``handcrafted``: the plumb-line estimator with orthogonal vanishing points ('HandCrafted+OVP',
   the paper's baseline) on the same frames: the median distortion ``k_diag`` and the median focal
   length over the frames whose vanishing points gave one; the focal length falls back to the
@@ -21,6 +23,9 @@
   at the image centre; the mapper refines ``f`` and ``k``.
 - ``colmap_selfcal_remapped``: ``colmap_selfcal``, then mapped again with its converged camera
   fixed, as ``deepsup_remapped`` (the same two passes without the network's starting point).
+- ``colmap_selfcal_remapped_fk``: ``colmap_selfcal``'s refinement (``f`` and ``k``; the
+  principal point at the image centre), then mapped again with it fixed: the peer of
+  ``deepsup_remapped_fk``.
 - ``uncalibrated``: no calibration at all: ``SIMPLE_PINHOLE`` with the same default guess, fixed.
 """
 
@@ -42,25 +47,40 @@ METHODS = (
     "multitask",
     "deepsup_refined",
     "deepsup_remapped",
+    "deepsup_remapped_fk",
     "handcrafted",
     "ground_truth",
     "colmap_selfcal",
     "colmap_selfcal_remapped",
+    "colmap_selfcal_remapped_fk",
     "uncalibrated",
 )
-NETWORK_METHODS = ("deepsup", "multitask", "deepsup_refined", "deepsup_remapped")
+NETWORK_METHODS = (
+    "deepsup",
+    "multitask",
+    "deepsup_refined",
+    "deepsup_remapped",
+    "deepsup_remapped_fk",
+)
 # The rows a network row must be ahead of (the issue's target; the remapped self-calibration is
 # the like-for-like peer of the remapped network row).
-PEER_METHODS = ("colmap_selfcal", "colmap_selfcal_remapped", "uncalibrated")
+PEER_METHODS = (
+    "colmap_selfcal",
+    "colmap_selfcal_remapped",
+    "colmap_selfcal_remapped_fk",
+    "uncalibrated",
+)
 LABELS = {
     "deepsup": "jaxcal DeepSup",
     "multitask": "jaxcal MultiTask",
     "deepsup_refined": "jaxcal DeepSup, refined by COLMAP",
     "deepsup_remapped": "jaxcal DeepSup, refined by COLMAP (f, c, k), then fixed",
+    "deepsup_remapped_fk": "jaxcal DeepSup, refined by COLMAP (f, k), then fixed",
     "handcrafted": "HandCrafted+OVP",
     "ground_truth": "Ground truth",
     "colmap_selfcal": "COLMAP self-calibration",
     "colmap_selfcal_remapped": "COLMAP self-calibration (f, c, k), then fixed",
+    "colmap_selfcal_remapped_fk": "COLMAP self-calibration (f, k), then fixed",
     "uncalibrated": "No calibration",
 }
 
@@ -90,6 +110,7 @@ class Method:
             else {"model": self.spec.model, "params": list(self.spec.params)},
             "refined_by_colmap": bool(self.spec and self.spec.refine),
             "remapped_fixed": bool(self.spec and self.spec.remap),
+            "principal_point_refined": bool(self.spec and self.spec.refine_principal_point),
             "note": self.note,
             "calibration_seconds": self.seconds,
         }
@@ -130,15 +151,22 @@ def network_method(network: Network, frames: np.ndarray, calib_frames: int) -> M
     )
 
 
-def refined_method(method: Method, key: str, *, remap: bool = False) -> Method:
-    """``method``'s camera as the starting point of COLMAP's refinement of ``f`` and ``k``; with
-    ``remap``, the sequence is then mapped again with the refined camera fixed."""
+def refined_method(
+    method: Method, key: str, *, remap: bool = False, principal_point: bool = False
+) -> Method:
+    """``method``'s camera as the starting point of COLMAP's refinement of ``f`` and ``k`` (and
+    of the principal point with ``principal_point``); with ``remap``, the sequence is then
+    mapped again with the refined camera fixed."""
     if method.spec is None:
         return dataclasses.replace(method, key=key)
-    spec = dataclasses.replace(method.spec, refine=True, remap=remap)
+    spec = dataclasses.replace(
+        method.spec, refine=True, remap=remap, refine_principal_point=principal_point
+    )
     note = method.note if method.spec.refine else f"{method.note}; COLMAP refines f and k from it"
+    if principal_point:
+        note += "; the principal point refined too"
     if remap:
-        note += "; the principal point refined too; then mapped again with the result fixed"
+        note += "; then mapped again with the result fixed"
     return dataclasses.replace(method, key=key, spec=spec, note=note)
 
 
@@ -215,13 +243,19 @@ def build_methods(
     builders = {
         "deepsup": deepsup,
         "deepsup_refined": lambda: refined_method(deepsup(), "deepsup_refined"),
-        "deepsup_remapped": lambda: refined_method(deepsup(), "deepsup_remapped", remap=True),
+        "deepsup_remapped": lambda: refined_method(
+            deepsup(), "deepsup_remapped", remap=True, principal_point=True
+        ),
+        "deepsup_remapped_fk": lambda: refined_method(deepsup(), "deepsup_remapped_fk", remap=True),
         "multitask": lambda: network_method(networks["multitask"], sequence.frames, calib_frames),
         "handcrafted": lambda: handcrafted_method(sequence.frames, calib_frames),
         "ground_truth": lambda: ground_truth_method(sequence.camera, hw),
         "colmap_selfcal": lambda: colmap_selfcal_method(hw),
         "colmap_selfcal_remapped": lambda: refined_method(
-            colmap_selfcal_method(hw), "colmap_selfcal_remapped", remap=True
+            colmap_selfcal_method(hw), "colmap_selfcal_remapped", remap=True, principal_point=True
+        ),
+        "colmap_selfcal_remapped_fk": lambda: refined_method(
+            colmap_selfcal_method(hw), "colmap_selfcal_remapped_fk", remap=True
         ),
         "uncalibrated": lambda: uncalibrated_method(hw),
     }
