@@ -68,7 +68,7 @@ def distorted(image: np.ndarray, K: np.ndarray, lam: float):
     return np.asarray(np.clip(np.round(np.asarray(warped) * 255.0), 0, 255), np.uint8), camera
 
 
-def _entry(path: str, hw, camera) -> dict:
+def calibration_entry(path: str, hw, camera) -> dict:
     f, cx, cy, lam = (float(getattr(camera, n)) for n in ("f", "cx", "cy", "lam"))
     height, width = hw
     K = np.asarray(camera.K(hw), np.float64).tolist()
@@ -96,7 +96,7 @@ def write_folder(out: Path, lams=LAMS) -> dict:
             views.append((f"{Path(name).stem}_lam{lam:+.1f}.png", warped, camera))
         for file_name, view, camera in views:
             cv2.imwrite(str(out / file_name), cv2.cvtColor(view, cv2.COLOR_RGB2BGR))
-            entries.append(_entry(file_name, hw, camera))
+            entries.append(calibration_entry(file_name, hw, camera))
     calibration = {"version": 1, "images": entries}
     (out / "calibration.json").write_text(json.dumps(calibration, indent=1) + "\n")
     return calibration
