@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.calibration.middlebury import calibration_entry
+from experiments.calibration.middlebury import calibration_entry, write_calibration
 
 BOARD = (9, 6)  # inner corners per row and column
 CAMERAS = ("left", "right")
@@ -191,8 +191,7 @@ def write_folder(source: Path, out: Path) -> dict:
         for name, data in samples[camera_name]:
             (out / name).write_bytes(data)
             entries.append(calibration_entry(name, opencv["hw"], camera))
-    calibration = {"version": 1, "images": entries}
-    (out / "calibration.json").write_text(json.dumps(calibration, indent=1) + "\n")
+    write_calibration(out, entries)
     (out / "chessboard.json").write_text(json.dumps(report, indent=1) + "\n")
     return report
 

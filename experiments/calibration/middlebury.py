@@ -76,6 +76,13 @@ def calibration_entry(path: str, hw, camera) -> dict:
             "lam": lam, "K": K}  # fmt: skip
 
 
+def write_calibration(out: Path, entries: list[dict]) -> dict:
+    """``out/calibration.json`` holding ``entries`` (:func:`calibration_entry`); returns it."""
+    calibration = {"version": 1, "images": entries}
+    (out / "calibration.json").write_text(json.dumps(calibration, indent=1) + "\n")
+    return calibration
+
+
 def write_folder(out: Path, lams=LAMS) -> dict:
     """The photographs and their distorted views in ``out`` with ``calibration.json``."""
     import cv2
@@ -97,9 +104,7 @@ def write_folder(out: Path, lams=LAMS) -> dict:
         for file_name, view, camera in views:
             cv2.imwrite(str(out / file_name), cv2.cvtColor(view, cv2.COLOR_RGB2BGR))
             entries.append(calibration_entry(file_name, hw, camera))
-    calibration = {"version": 1, "images": entries}
-    (out / "calibration.json").write_text(json.dumps(calibration, indent=1) + "\n")
-    return calibration
+    return write_calibration(out, entries)
 
 
 def main(argv=None) -> int:
