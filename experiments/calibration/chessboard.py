@@ -121,8 +121,9 @@ def calibrate_views(images: list[np.ndarray]) -> dict:
         [board_points()] * len(used), [c[:, None].astype(np.float32) for c in corners],
         hw[::-1], K0, None, flags=flags,
     )  # fmt: skip
+    poses = np.concatenate([np.ravel(rvecs), np.ravel(tvecs)])
     return {"K": K, "dist": dist.ravel(), "rms_px": float(rms), "views": used, "hw": hw,
-            "corners": corners, "poses": np.concatenate([np.ravel(rvecs), np.ravel(tvecs)])}  # fmt: skip
+            "corners": corners, "poses": poses}  # fmt: skip
 
 
 def division_reprojection(params: np.ndarray, n_views: int) -> np.ndarray:
