@@ -313,6 +313,7 @@ def test_every_available_method_was_mapped_with_its_camera(quick_run):
         ("colmap_selfcal_remapped", selfcal),
         ("deepsup_remapped_fk", deepsup),
         ("colmap_selfcal_remapped_fk", selfcal),
+        ("ground_truth_remapped_fk", rows["ground_truth"]),
     ):
         row = rows[key]
         assert row["method"]["remapped_fixed"] and row["method"]["refined_by_colmap"]

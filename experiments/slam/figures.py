@@ -18,6 +18,7 @@ COLOURS = {
     "deepsup_remapped_fk": "tab:brown",
     "handcrafted": "tab:orange",
     "ground_truth": "tab:green",
+    "ground_truth_remapped_fk": "lime",
     "colmap_selfcal": "tab:red",
     "colmap_selfcal_remapped": "tab:pink",
     "colmap_selfcal_remapped_fk": "gold",

@@ -18,6 +18,9 @@
   default guess when no frame does; principal point and distortion centre at the image centre;
   fixed.
 - ``ground_truth``: the true camera; fixed.
+- ``ground_truth_remapped_fk``: the true camera as the start of the (f, k) refinement, then
+  mapped again with the result fixed: a reference, not a method. It says what the two passes
+  cost when the principal point is right, i.e. how much of the (f, k) rows' error is theirs.
 - ``colmap_selfcal``: COLMAP's self-calibration from its default guess: ``SIMPLE_DIVISION`` with
   ``f = 1.2 max(W, H)`` (COLMAP's ``default_focal_length_factor``), ``k = 0``, the principal point
   at the image centre; the mapper refines ``f`` and ``k``.
@@ -50,6 +53,7 @@ METHODS = (
     "deepsup_remapped_fk",
     "handcrafted",
     "ground_truth",
+    "ground_truth_remapped_fk",
     "colmap_selfcal",
     "colmap_selfcal_remapped",
     "colmap_selfcal_remapped_fk",
@@ -78,6 +82,7 @@ LABELS = {
     "deepsup_remapped_fk": "jaxcal DeepSup, refined by COLMAP (f, k), then fixed",
     "handcrafted": "HandCrafted+OVP",
     "ground_truth": "Ground truth",
+    "ground_truth_remapped_fk": "Ground truth, refined by COLMAP (f, k), then fixed",
     "colmap_selfcal": "COLMAP self-calibration",
     "colmap_selfcal_remapped": "COLMAP self-calibration (f, c, k), then fixed",
     "colmap_selfcal_remapped_fk": "COLMAP self-calibration (f, k), then fixed",
@@ -250,6 +255,9 @@ def build_methods(
         "multitask": lambda: network_method(networks["multitask"], sequence.frames, calib_frames),
         "handcrafted": lambda: handcrafted_method(sequence.frames, calib_frames),
         "ground_truth": lambda: ground_truth_method(sequence.camera, hw),
+        "ground_truth_remapped_fk": lambda: refined_method(
+            ground_truth_method(sequence.camera, hw), "ground_truth_remapped_fk", remap=True
+        ),
         "colmap_selfcal": lambda: colmap_selfcal_method(hw),
         "colmap_selfcal_remapped": lambda: refined_method(
             colmap_selfcal_method(hw), "colmap_selfcal_remapped", remap=True, principal_point=True
