@@ -13,8 +13,8 @@ What depends on the calibration and what does not:
   off), or refined from the default guess for COLMAP's own self-calibration (focal length and
   ``k``; the principal point stays fixed, COLMAP's default), or, for a ``remap`` row, refined
   (``f`` and ``k``, or ``f``, ``c`` and ``k``) and then mapped again with the result fixed.
-  Runs differ by the mapper's random seed (initial-pair and registration RANSAC); each seed is
-  deterministic.
+  Runs differ by the mapper's random seed (initial-pair and registration RANSAC); a seed's ATE
+  still varies by a few centimetres between invocations (experiments/slam/README.md).
 
 Cameras are COLMAP ``SIMPLE_DIVISION`` (``f, cx, cy, k``: jaxcal's model and units, see
 :meth:`jaxcal.Camera.colmap_params`) or ``SIMPLE_PINHOLE`` for the uncalibrated row; one camera is
