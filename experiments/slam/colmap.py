@@ -14,7 +14,8 @@ What depends on the calibration and what does not:
   ``k``; the principal point stays fixed, COLMAP's default), or, for a ``remap`` row, refined
   (``f`` and ``k``, or ``f``, ``c`` and ``k``) and then mapped again with the result fixed.
   Runs differ by the mapper's random seed (initial-pair and registration RANSAC); a seed's ATE
-  still varies by a few centimetres between invocations (experiments/slam/README.md).
+  still varies between invocations, by up to 0.14 m in the ground-truth row of a 400-frame
+  drive (experiments/slam/README.md).
 
 Cameras are COLMAP ``SIMPLE_DIVISION`` (``f, cx, cy, k``: jaxcal's model and units, see
 :meth:`jaxcal.Camera.colmap_params`) or ``SIMPLE_PINHOLE`` for the uncalibrated row; one camera is
