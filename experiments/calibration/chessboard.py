@@ -131,17 +131,18 @@ def division_reprojection(params: np.ndarray, n_views: int) -> np.ndarray:
     ``params = (f_px, cx_px, cy_px, lam, rvecs (n_views x 3), tvecs (n_views x 3))``."""
     import cv2
 
+    from jaxcal.twoview import distort_points
+
     f_px, cx_px, cy_px, lam = params[:4]
     rvecs = params[4 : 4 + 3 * n_views].reshape(n_views, 3)
     tvecs = params[4 + 3 * n_views :].reshape(n_views, 3)
     K = np.array([[f_px, 0, cx_px], [0, f_px, cy_px], [0, 0, 1]])
+    board = board_points()
     points = np.stack(
-        [cv2.projectPoints(board_points(), r, t, K, None)[0].reshape(-1, 2) for r, t in
+        [cv2.projectPoints(board, r, t, K, None)[0].reshape(-1, 2) for r, t in
          zip(rvecs, tvecs, strict=True)]
     )  # fmt: skip
-    s_u = (points - [cx_px, cy_px]) / f_px
-    discriminant = np.maximum(1.0 - 4.0 * lam * np.sum(s_u**2, axis=-1, keepdims=True), 0.0)
-    s_d = 2.0 * s_u / (1.0 + np.sqrt(discriminant))  # jaxcal.distortion.distort, in numpy
+    s_d, _ = distort_points((points - [cx_px, cy_px]) / f_px, lam)
     return s_d * f_px + [cx_px, cy_px]
 
 

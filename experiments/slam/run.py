@@ -248,8 +248,7 @@ def _refined_text(row: dict, hw) -> str:
         return ""
     f_px, cx_px, cy_px, k = run["camera_params"]
     text = f" -> f {f_px / hw[1]:.3f}, lam {k:+.3f}"
-    # Results written before the (f, k) rows marked a refined principal point by the remap alone.
-    if row["method"].get("principal_point_refined", row["method"].get("remapped_fixed")):
+    if row["method"]["principal_point_refined"]:
         text += f", c ({cx_px / hw[1]:.3f}, {cy_px / hw[0]:.3f})"
     return text
 
