@@ -10,6 +10,11 @@ M-estimate beside it and each parameter's spread. ``--undistort DIR`` writes und
 all-source-pixels (1)) and their calibration (``DIR/calibration.json``, ``lam = 0``).
 ``--export FILE`` writes OpenCV YAML, ORB-SLAM2/3 YAML or COLMAP ``cameras.txt``.
 
+``--sequence-lines`` (a sequence, the network) keeps the network's focal length and takes the
+distortion and the principal point (the distortion centre) from one plumb-line fit to the curves
+of the aggregated frames pooled (:func:`jaxcal.baselines.lines.estimate_lambda_frames`): a
+hundred frames of one camera pin both far better than the network's per-frame medians do.
+
 ``--method lines`` uses the hand-crafted plumb-line estimator instead of the network: it gives
 the distortion and, with ``lines+ovp``, the focal length from orthogonal vanishing points; plain
 ``lines`` reports ``f`` (and ``lam``, which is measured in units of ``f``) as unknown unless
@@ -437,6 +442,12 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--aggregate", choices=("median", "huber"), default="median", help="the aggregate"
     )
+    parser.add_argument(
+        "--sequence-lines",
+        action="store_true",
+        help="the sequence's distortion and principal point from plumb lines pooled over the "
+        "aggregated frames (the focal length stays the network's)",
+    )
     parser.add_argument("--every", type=int, default=1, metavar="N", help="keep every N-th frame")
     parser.add_argument("--max-frames", type=int, metavar="N", help="at most N frames per video")
     parser.add_argument("--undistort", metavar="DIR", help="write undistorted PNGs into DIR")
@@ -471,6 +482,8 @@ def _check_arguments(parser: argparse.ArgumentParser, args) -> None:
         parser.error(f"--focal must be a positive f_px / W, got {args.focal}")
     if args.alpha is not None and args.undistort is None:
         parser.error("--alpha needs --undistort DIR")
+    if args.sequence_lines and args.method != "network":
+        parser.error("--sequence-lines refines the network's aggregate: it needs --method network")
 
 
 class _Errors:
@@ -566,6 +579,41 @@ def _calibrate_all(args, sources, predictor, errors, progress) -> list[dict]:
     return records
 
 
+def plumb_line_aggregate(aggregate: dict, frames) -> dict:
+    """``aggregate`` with ``lam`` and the principal point of one plumb-line fit to ``frames``
+    (the images it was aggregated over); ``f`` stays. The fit is kept under ``distortion``."""
+    from jaxcal.baselines.lines import estimate_lambda_frames
+    from jaxcal.export import calibration_record
+
+    if aggregate.get("f") is None:
+        raise ValueError("the aggregate has no focal length to express the plumb lines' lam in")
+    fit = estimate_lambda_frames(frames, f=aggregate["f"])
+    hw = (aggregate["height"], aggregate["width"])
+    camera = calibration_record(hw, f=aggregate["f"], cx=fit["cx"], cy=fit["cy"], lam=fit["lam"])
+    kept = ("method", "k_diag", "n_frames", "frames_with_curves", "n_curves", "residual_px")
+    network = {name: aggregate[name] for name in ("cx", "cy", "lam")}
+    return {
+        **aggregate,
+        **camera,
+        "distortion": {key: fit[key] for key in kept} | {"network": network},
+    }
+
+
+def _aggregated_frames(args, sources, records: list[dict], aggregate: dict):
+    """The images of the records ``aggregate`` was taken over, read again, in order."""
+    wanted = {record["path"] for record in records[: aggregate["n"]]}
+    frames = iter_frames(
+        sources, every=args.every, max_frames=args.max_frames, on_error=_Errors(skip=True)
+    )
+    seen = 0
+    for frame in frames:
+        if frame.name in wanted:
+            yield frame.image
+            seen += 1
+            if seen == len(wanted):
+                return
+
+
 def _print_summary(console, records: list[dict], aggregate: dict | None) -> None:
     for record in records[:_LISTED_FRAMES]:
         console.print(f"{record['path']}: {_describe(record)}")
@@ -578,6 +626,13 @@ def _print_summary(console, records: list[dict], aggregate: dict | None) -> None
         console.print(f"  {alternative['method']}: {_describe(alternative)}")
         spread = ", ".join(f"{k} {v['mad']:.3g}" for k, v in aggregate["spread"].items())
         console.print(f"  spread over the frames (robust std): {spread}")
+        if "distortion" in aggregate:
+            fit, network = aggregate["distortion"], aggregate["distortion"]["network"]
+            console.print(
+                f"  lam and c from plumb lines: {fit['n_curves']} straight curves in "
+                f"{fit['n_frames']} frames, {fit['residual_px']:.2g} px rms (the network's: "
+                f"lam {network['lam']:+.3f}, c ({network['cx']:.3f}, {network['cy']:.3f}))"
+            )
 
 
 def _export(args, sources, records, aggregate, console) -> None:
@@ -644,6 +699,11 @@ def run(args) -> int:
     aggregate = None
     if args.sequence or any(s.kind == "video" for s in sources):
         aggregate = aggregate_records(records, first=args.sequence_frames, method=args.aggregate)
+        if args.sequence_lines:
+            frames = _aggregated_frames(args, sources, records, aggregate)
+            aggregate = plumb_line_aggregate(aggregate, frames)
+    elif args.sequence_lines:
+        raise ValueError("--sequence-lines needs a sequence: pass --sequence or a video")
     document = calibration_document(
         records, checkpoint=checkpoint, method=args.method, mirror_averaged=mirror_averaged,
         aggregate=aggregate, skipped=errors.skipped,

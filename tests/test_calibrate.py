@@ -7,9 +7,10 @@ import jax
 import numpy as np
 import pytest
 from test_inference import write_tiny_checkpoint
-from test_lines import line_image
+from test_lines import _supersampled_line_image, line_image
 
 from jaxcal import calibrate, export
+from jaxcal.baselines.lines import lam_from_k_diag
 from jaxcal.camera import Camera
 from jaxcal.warp import distort_image
 
@@ -193,6 +194,44 @@ def test_lines_method_end_to_end(tmp_path, capsys):
     assert record["K"][0][0] == pytest.approx(f * 640)
     code, _, err = _run(capsys, path, "--method", "lines", "--export", tmp_path / "c.yaml")
     assert code == 1 and "--focal" in err
+
+
+def test_sequence_lines_take_distortion_and_centre_from_pooled_plumb_lines(
+    tmp_path, capsys, checkpoint
+):
+    hw, f, lam, centre = (188, 621), 0.6, -0.39, (0.47 * 621, 0.54 * 188)
+    for seed in range(4):
+        gray = _supersampled_line_image(hw, f, lam, seed=seed, centre=centre)
+        _write_png(tmp_path / "frames" / f"{seed}.png", np.repeat(gray[..., None], 3, 2))
+    common = (tmp_path / "frames", "--checkpoint", checkpoint, "--sequence", "--json", "-")
+    code, out, err = _run(capsys, *common, "--quiet")
+    assert code == 0, err
+    network = json.loads(out)["aggregate"]
+    code, out, err = _run(capsys, *common, "--sequence-lines")
+    assert code == 0, err
+    aggregate = export.validate_document(json.loads(out))["aggregate"]
+    fit = aggregate["distortion"]
+    assert fit["method"] == "lines-frames" and fit["n_frames"] == 4
+    assert fit["network"] == {k: network[k] for k in ("cx", "cy", "lam")}
+    # The focal length stays the (tiny, untrained) network's; lam is the lines' k in its units.
+    assert aggregate["f"] == network["f"]
+    assert aggregate["lam"] == pytest.approx(
+        lam_from_k_diag(fit["k_diag"], network["f"], hw), rel=1e-12
+    )
+    assert lam_from_k_diag(fit["k_diag"], f, hw) == pytest.approx(lam, rel=0.03)
+    assert aggregate["cx"] * 621 == pytest.approx(centre[0], abs=2.5)
+    assert aggregate["cy"] * 188 == pytest.approx(centre[1], abs=2.5)
+    K = np.asarray(aggregate["K"])
+    assert (K[0, 2], K[1, 2]) == pytest.approx((aggregate["cx"] * 621, aggregate["cy"] * 188))
+
+
+def test_sequence_lines_needs_a_sequence_and_the_network(tmp_path, capsys, checkpoint):
+    image = _write_png(tmp_path / "a.png", np.repeat(line_image(HW, 0.8, -0.3)[..., None], 3, 2))
+    code, _, err = _run(capsys, image, "--checkpoint", checkpoint, "--sequence-lines")
+    _one_line_error(code, err, "--sequence-lines needs a sequence")
+    with pytest.raises(SystemExit) as exit_info:
+        calibrate.main([str(image), "--method", "lines", "--sequence-lines"])
+    assert exit_info.value.code == 2
 
 
 # ---- bad input ----------------------------------------------------------------------------

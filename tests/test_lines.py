@@ -193,3 +193,46 @@ def test_robust_to_curved_clutter_noise_and_jpeg():
 def test_bad_images_raise_clear_errors(image, message):
     with pytest.raises(ValueError, match=message):
         lines.estimate_lambda(image)
+
+
+def _supersampled_line_image(hw, f, lam, *, seed, centre):
+    """:func:`line_image` rendered at twice the size and area-averaged down: the plain one's
+    bilinear pull aliases the edges, which biases a centre fit by a few pixels."""
+    big_hw = (2 * hw[0], 2 * hw[1])
+    big = line_image(big_hw, f, lam, seed=seed, centre=(2 * centre[0] + 0.5, 2 * centre[1] + 0.5))
+    return cv2.resize(big, hw[::-1], interpolation=cv2.INTER_AREA)
+
+
+def test_frames_of_one_camera_pooled_pin_the_centre_and_lambda():
+    hw, f, lam = (188, 621), 0.58, -0.39
+    centre = (0.47 * 621, 0.54 * 188)  # 18 and 8 pixels from the image centre
+    frames = [_supersampled_line_image(hw, f, lam, seed=seed, centre=centre) for seed in range(6)]
+    pooled = lines.estimate_lambda_frames(frames, f=f)
+    assert pooled["method"] == "lines-frames"
+    assert (pooled["n_frames"], pooled["frames_with_curves"]) == (6, 6)
+    assert pooled["cx"] * 621 == pytest.approx(centre[0], abs=2.5)
+    assert pooled["cy"] * 188 == pytest.approx(centre[1], abs=2.5)
+    assert _relative_error(pooled["lam"], lam) < 0.03
+    # Without the centre refined, the fit keeps the image centre and k absorbs the offset.
+    fixed = lines.estimate_lambda_frames(frames, f=f, refine_centre=False)
+    assert (fixed["cx"], fixed["cy"]) == pytest.approx((310 / 621, 93.5 / 188))
+    assert fixed["residual_px"] > pooled["residual_px"]
+
+
+def test_one_frame_pooled_is_the_single_image_fit():
+    image = line_image((188, 621), 0.7, -0.3, seed=3, centre=(300.0, 97.0))
+    single = lines.estimate_lambda(image, f=0.7, refine_centre=True)
+    pooled = lines.estimate_lambda_frames([image], f=0.7)
+    for key in ("k_diag", "lam", "cx", "cy", "n_curves", "residual_px"):
+        assert pooled[key] == pytest.approx(single[key], rel=1e-9)
+
+
+def test_pooled_frames_reject_mixed_sizes_and_empty_input():
+    a = line_image((188, 621), 0.7, -0.3, seed=1)
+    b = line_image((200, 621), 0.7, -0.3, seed=2)
+    with pytest.raises(ValueError, match="frame 1 is 621x200 pixels, the first 621x188"):
+        lines.estimate_lambda_frames([a, b])
+    with pytest.raises(ValueError, match="no frames"):
+        lines.estimate_lambda_frames([])
+    with pytest.raises(ValueError, match="too few straight structures"):
+        lines.estimate_lambda_frames([np.full((188, 621), 90, np.uint8)] * 3)

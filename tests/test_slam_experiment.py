@@ -26,6 +26,7 @@ from test_kitti import write_date, write_drive  # noqa: E402
 
 from experiments.slam import camera_probe, colmap, evaluate, methods, sequence  # noqa: E402
 from experiments.slam import run as slam  # noqa: E402
+from jaxcal.baselines.lines import lam_from_k_diag  # noqa: E402
 from jaxcal.camera import Camera  # noqa: E402
 from jaxcal.distortion import distort  # noqa: E402
 from jaxcal.warp import distort_image  # noqa: E402
@@ -292,12 +293,22 @@ def test_every_available_method_was_mapped_with_its_camera(quick_run):
     assert deepsup["method"]["available"] and len(deepsup["runs"]) == 1
     params = deepsup["method"]["colmap_camera"]["params"]
     assert params[3] == pytest.approx(deepsup["method"]["calibration"]["lam"])
-    for key in ("deepsup", "handcrafted", "ground_truth", "uncalibrated"):
+    for key in ("deepsup", "deepsup_lines", "handcrafted", "ground_truth", "uncalibrated"):
         (run,) = rows[key]["runs"]
         if run["camera_params"] is not None:  # a fixed camera stays fixed
             np.testing.assert_allclose(
                 run["camera_params"], rows[key]["method"]["colmap_camera"]["params"]
             )
+    # The network's focal length; k and the centre from the plumb lines of the same frames.
+    lines_row = rows["deepsup_lines"]["method"]
+    assert lines_row["available"], lines_row["note"]
+    f_px, cx_px, cy_px, k = lines_row["colmap_camera"]["params"]
+    assert f_px == pytest.approx(params[0])
+    assert (cx_px, cy_px) != pytest.approx(tuple(params[1:3]))
+    assert lines_row["calibration"]["lam"] == pytest.approx(
+        lam_from_k_diag(lines_row["calibration"]["k_diag"], deepsup["method"]["calibration"]["f"],
+                        (96, 320))
+    )  # fmt: skip
     selfcal = rows["colmap_selfcal"]
     (run,) = selfcal["runs"]
     assert selfcal["method"]["refined_by_colmap"] and run["camera_params"] is not None
@@ -335,10 +346,17 @@ def test_every_available_method_was_mapped_with_its_camera(quick_run):
         else:
             assert row["method"]["principal_point_refined"]
             assert not np.allclose(first["camera_params"][1:3], start_c)
+    # The same two passes from the plumb-line camera. The stand-in's few box edges at 320x96
+    # make a poor one (k half again too strong), from which the first pass may not reconstruct;
+    # the passes themselves are checked on the rows above.
+    row = rows["deepsup_lines_remapped_fk"]["method"]
+    assert row["remapped_fixed"] and row["refined_by_colmap"] and not row["principal_point_refined"]
+    assert row["colmap_camera"] == lines_row["colmap_camera"]
+    assert rows["deepsup_lines_remapped_fk"]["runs"][0]["first_pass"] is not None
     assert rows["deepsup"]["runs"][0]["first_pass"] is None
     assert rows["multitask"]["runs"] == [] and not rows["multitask"]["method"]["available"]
     assert results["verdict"]["multitask"] == {"available": False}
-    for key in ("deepsup", "deepsup_refined", "deepsup_remapped", "deepsup_remapped_fk"):
+    for key in set(methods.NETWORK_METHODS) - {"multitask"}:
         assert set(results["verdict"][key]["ahead_of"]) == set(methods.PEER_METHODS)
 
 

@@ -16,6 +16,8 @@ COLOURS = {
     "deepsup_refined": "tab:olive",
     "deepsup_remapped": "tab:gray",
     "deepsup_remapped_fk": "tab:brown",
+    "deepsup_lines": "navy",
+    "deepsup_lines_remapped_fk": "teal",
     "handcrafted": "tab:orange",
     "ground_truth": "tab:green",
     "ground_truth_remapped_fk": "lime",

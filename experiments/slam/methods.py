@@ -12,6 +12,13 @@
   bundle adjustment, then the paper's fixed-camera mapping with that calibration.
 - ``deepsup_remapped_fk``: the same two passes, but the first refines ``f`` and ``k`` only, as
   ``deepsup_refined`` does: the principal point stays the network's.
+- ``deepsup_lines``: DeepSup's focal length (the median, as ``deepsup``) with the distortion and
+  its centre (the principal point) from one plumb-line fit to the curves of the same frames
+  pooled (:func:`jaxcal.baselines.lines.estimate_lambda_frames`); fixed. The network is the only
+  source of ``f``; the curves of a hundred frames pin ``k`` and the centre better than it does.
+- ``deepsup_lines_remapped_fk``: that camera through ``deepsup_remapped_fk``'s two passes
+  (COLMAP refines ``f`` and ``k``, the principal point stays the plumb lines'; then mapped again
+  with the result fixed).
 - ``handcrafted``: the plumb-line estimator with orthogonal vanishing points ('HandCrafted+OVP',
   the paper's baseline) on the same frames: the median distortion ``k_diag`` and the median focal
   length over the frames whose vanishing points gave one; the focal length falls back to the
@@ -51,6 +58,8 @@ METHODS = (
     "deepsup_refined",
     "deepsup_remapped",
     "deepsup_remapped_fk",
+    "deepsup_lines",
+    "deepsup_lines_remapped_fk",
     "handcrafted",
     "ground_truth",
     "ground_truth_remapped_fk",
@@ -65,6 +74,8 @@ NETWORK_METHODS = (
     "deepsup_refined",
     "deepsup_remapped",
     "deepsup_remapped_fk",
+    "deepsup_lines",
+    "deepsup_lines_remapped_fk",
 )
 # The rows a network row must be ahead of (the issue's target; the remapped self-calibration is
 # the like-for-like peer of the remapped network row).
@@ -80,6 +91,9 @@ LABELS = {
     "deepsup_refined": "jaxcal DeepSup, refined by COLMAP",
     "deepsup_remapped": "jaxcal DeepSup, refined by COLMAP (f, c, k), then fixed",
     "deepsup_remapped_fk": "jaxcal DeepSup, refined by COLMAP (f, k), then fixed",
+    "deepsup_lines": "jaxcal DeepSup f, plumb-line k and c",
+    "deepsup_lines_remapped_fk": "jaxcal DeepSup f, plumb-line k and c, refined by COLMAP (f, k), "
+    "then fixed",
     "handcrafted": "HandCrafted+OVP",
     "ground_truth": "Ground truth",
     "ground_truth_remapped_fk": "Ground truth, refined by COLMAP (f, k), then fixed",
@@ -175,6 +189,31 @@ def refined_method(
     return dataclasses.replace(method, key=key, spec=spec, note=note)
 
 
+def network_lines_method(network_row: Method, frames: np.ndarray, calib_frames: int) -> Method:
+    """``network_row``'s focal length with ``k`` and the distortion centre of one plumb-line
+    fit to the curves of the first ``calib_frames`` frames."""
+    from jaxcal.baselines.lines import estimate_lambda_frames
+
+    if network_row.spec is None:
+        return dataclasses.replace(network_row, key="deepsup_lines")
+    started = time.perf_counter()
+    hw = frames.shape[1:3]
+    used = frames[:calib_frames]
+    f = network_row.calibration["f"]
+    try:
+        fit = estimate_lambda_frames(used, f=f)
+    except ValueError as error:
+        return Method("deepsup_lines", None, None, f"plumb lines: {error}")
+    camera = Camera(f, fit["cx"], fit["cy"], fit["lam"])
+    note = (
+        f"f: {network_row.note}; k and the centre: one plumb-line fit to the {fit['n_curves']} "
+        f"straight curves of those {fit['n_frames']} frames"
+    )
+    calibration = _fields(camera) | {"k_diag": fit["k_diag"], "residual_px": fit["residual_px"]}
+    seconds = network_row.seconds + time.perf_counter() - started
+    return Method("deepsup_lines", division_spec(camera, hw), calibration, note, seconds)
+
+
 def handcrafted_method(frames: np.ndarray, calib_frames: int) -> Method:
     from jaxcal.baselines.lines import estimate_lambda, lam_from_k_diag
 
@@ -245,8 +284,15 @@ def build_methods(
     deepsup = functools.cache(
         lambda: network_method(networks["deepsup"], sequence.frames, calib_frames)
     )
+    deepsup_lines = functools.cache(
+        lambda: network_lines_method(deepsup(), sequence.frames, calib_frames)
+    )
     builders = {
         "deepsup": deepsup,
+        "deepsup_lines": deepsup_lines,
+        "deepsup_lines_remapped_fk": lambda: refined_method(
+            deepsup_lines(), "deepsup_lines_remapped_fk", remap=True
+        ),
         "deepsup_refined": lambda: refined_method(deepsup(), "deepsup_refined"),
         "deepsup_remapped": lambda: refined_method(
             deepsup(), "deepsup_remapped", remap=True, principal_point=True

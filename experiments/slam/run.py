@@ -239,7 +239,7 @@ def _calibration_text(row: dict) -> str:
         return "-"
     lam = calibration.get("lam")
     text = f"f {calibration['f']:.3f}, lam " + ("-" if lam is None else f"{lam:+.3f}")
-    return text
+    return text + f", c ({calibration['cx']:.3f}, {calibration['cy']:.3f})"
 
 
 def _refined_text(row: dict, hw) -> str:

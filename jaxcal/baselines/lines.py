@@ -460,6 +460,73 @@ def camera_for_undistortion(result: dict, hw: tuple[int, int], f: float | None =
     return Camera(f, result["cx"], result["cy"], lam_from_k_diag(result["k_diag"], f, hw))
 
 
+def _fit_distortion(
+    curves_px: list[np.ndarray],
+    centre_work: np.ndarray,
+    radius_work: float,
+    working_hw: tuple[int, int],
+    scale: float,
+    *,
+    refine_centre: bool,
+    k_max: float,
+    grid: int,
+    iterations: int,
+):
+    """Plumb-line fit of ``k`` (and the centre) to curves in working pixels: the grid search,
+    then rounds of merging collinear pieces and dropping curves that stay bent. Returns
+    ``(curves, weights, k)``; ``curves.centre`` is the (refined) centre. ``scale`` is the
+    working copy's size over the image's."""
+    curves = _CurveSet(curves_px, centre_work, radius_work)
+    weights = np.ones(len(curves_px))
+    scale_px = _INITIAL_SCALE_PX * scale
+    k = _search_k(curves, weights, scale_px, k_max=k_max, grid=grid)
+    for _ in range(max(1, iterations)):
+        merged = _CurveSet(_merge_collinear(curves, k), centre_work, radius_work)
+        residuals = merged.residuals_px2(k)
+        noise_px = max(float(np.sqrt(np.median(residuals))), _MIN_NOISE_PX)
+        inliers = residuals <= (_INLIER_PER_NOISE * noise_px) ** 2
+        if inliers.sum() < 2:  # keep the curves the weights belong to
+            break
+        curves, weights = merged, inliers.astype(np.float64)
+        scale_px = _SCALE_PER_NOISE * noise_px
+        k = _search_k(curves, weights, scale_px, k_max=k_max, grid=grid)
+    if refine_centre:
+        k = _refine_centre(curves, weights, scale_px, k, working_hw, k_max=k_max)
+    return curves, weights, k
+
+
+def _distortion_result(curves, weights, k, hw, scale, method: str, n_candidates: int) -> dict:
+    centre_px = (curves.centre + 0.5) / scale - 0.5
+    kept = weights > 0
+    residual = curves.residuals_px2(k)[kept]
+    return {
+        "method": method,
+        "k_diag": k,
+        "lam": None,
+        "f": None,
+        "f_for_lam": None,
+        "cx": float(centre_px[0] / hw[1]),
+        "cy": float(centre_px[1] / hw[0]),
+        "n_curves": int(kept.sum()),
+        "n_candidates": n_candidates,
+        "n_points": int(curves.counts[kept].sum()),
+        "residual_px": float(np.sqrt(np.average(residual, weights=curves.counts[kept])) / scale),
+    }
+
+
+def _working_centre(centre, hw, scale) -> np.ndarray:
+    # Pixel centres map as x' = (x + 0.5) s - 0.5 between the image and its working copy.
+    centre_px = np.array([(hw[1] - 1) / 2, (hw[0] - 1) / 2]) if centre is None else centre
+    return (np.asarray(centre_px, np.float64) + 0.5) * scale - 0.5
+
+
+def _with_lam(result: dict, f: float | None, hw) -> dict:
+    if f is not None:
+        result["f_for_lam"] = float(f)
+        result["lam"] = lam_from_k_diag(result["k_diag"], f, hw)
+    return result
+
+
 def estimate_lambda(
     image: np.ndarray,
     *,
@@ -505,46 +572,91 @@ def estimate_lambda(
         raise ValueError(
             f"found {len(curves_px)} edge curves: too few straight structures for plumb lines"
         )
-    # Pixel centres map as x' = (x + 0.5) s - 0.5 between the image and its working copy.
-    centre_px = np.array([(hw[1] - 1) / 2, (hw[0] - 1) / 2]) if centre is None else centre
-    centre_work = (np.asarray(centre_px, np.float64) + 0.5) * scale - 0.5
-    radius_work = 0.5 * math.hypot(*working.shape)
-    curves = _CurveSet(curves_px, centre_work, radius_work)
-    weights = np.ones(len(curves_px))
-    scale_px = _INITIAL_SCALE_PX * scale
-    k = _search_k(curves, weights, scale_px, k_max=k_max, grid=grid)
-    for _ in range(max(1, iterations)):
-        merged = _CurveSet(_merge_collinear(curves, k), centre_work, radius_work)
-        residuals = merged.residuals_px2(k)
-        noise_px = max(float(np.sqrt(np.median(residuals))), _MIN_NOISE_PX)
-        inliers = residuals <= (_INLIER_PER_NOISE * noise_px) ** 2
-        if inliers.sum() < 2:  # keep the curves the weights belong to
-            break
-        curves, weights = merged, inliers.astype(np.float64)
-        scale_px = _SCALE_PER_NOISE * noise_px
-        k = _search_k(curves, weights, scale_px, k_max=k_max, grid=grid)
-    if refine_centre:
-        k = _refine_centre(curves, weights, scale_px, k, working.shape, k_max=k_max)
-    centre_px = (curves.centre + 0.5) / scale - 0.5
-    kept = weights > 0
-    residual = curves.residuals_px2(k)[kept]
-    result = {
-        "method": "lines+ovp" if vanishing_points else "lines",
-        "k_diag": k,
-        "lam": None,
-        "f": None,
-        "f_for_lam": None,
-        "cx": float(centre_px[0] / hw[1]),
-        "cy": float(centre_px[1] / hw[0]),
-        "n_curves": int(kept.sum()),
-        "n_candidates": len(curves_px),
-        "n_points": int(curves.counts[kept].sum()),
-        "residual_px": float(np.sqrt(np.average(residual, weights=curves.counts[kept])) / scale),
-    }
+    curves, weights, k = _fit_distortion(
+        curves_px,
+        _working_centre(centre, hw, scale),
+        0.5 * math.hypot(*working.shape),
+        working.shape,
+        scale,
+        refine_centre=refine_centre,
+        k_max=k_max,
+        grid=grid,
+        iterations=iterations,
+    )
+    method = "lines+ovp" if vanishing_points else "lines"
+    result = _distortion_result(curves, weights, k, hw, scale, method, len(curves_px))
     if vanishing_points:
-        result["f"] = _focal_from_vanishing_points(curves, k, kept, working.shape)
-    f_for_lam = f if f is not None else result["f"]
-    if f_for_lam is not None:
-        result["f_for_lam"] = float(f_for_lam)
-        result["lam"] = lam_from_k_diag(k, f_for_lam, hw)
-    return result
+        result["f"] = _focal_from_vanishing_points(curves, k, weights > 0, working.shape)
+    return _with_lam(result, f if f is not None else result["f"], hw)
+
+
+def estimate_lambda_frames(
+    frames,
+    *,
+    centre: tuple[float, float] | None = None,
+    f: float | None = None,
+    refine_centre: bool = True,
+    max_side: int = 2048,
+    min_length: float = 0.04,
+    k_max: float = 1.0,
+    grid: int = 61,
+    iterations: int = 2,
+) -> dict:
+    """One plumb-line fit of ``k`` and the distortion centre to the curves of many frames of
+    one camera (a video).
+
+    A single view has few long lines and they constrain the centre weakly (off by default in
+    :func:`estimate_lambda`); pooled over a video's frames, the curves fix both: on rendered
+    drives ``k`` lands within a few percent and the centre within a few pixels, where the
+    network's per-frame estimates, even as a median over the same frames, are off by around a
+    tenth in ``k`` and ten pixels in ``cx`` (experiments/slam/README.md).
+
+    Args:
+      frames: an iterable of images of one size (as :func:`estimate_lambda` takes them).
+      refine_centre: estimate the centre with ``k`` (on by default here); ``False`` keeps
+        ``centre``.
+      Others: as :func:`estimate_lambda`.
+
+    Returns:
+      :func:`estimate_lambda`'s dict (``method`` ``"lines-frames"``) with ``n_frames``, the
+      frames read, and ``frames_with_curves``.
+
+    Raises:
+      ValueError: no frames, frames of different sizes, or too few curves over all of them.
+    """
+    curves_px, hw, scale, n_frames, with_curves = [], None, 1.0, 0, 0
+    for index, frame in enumerate(frames):
+        gray = _grayscale(frame)
+        if hw is not None and gray.shape != hw:
+            raise ValueError(
+                f"frame {index} is {gray.shape[1]}x{gray.shape[0]} pixels, the first "
+                f"{hw[1]}x{hw[0]}: plumb lines pool frames of one camera"
+            )
+        hw = gray.shape
+        working, scale = _working_image(gray, max_side)
+        found = detect_curves(working, min_length=min_length)
+        curves_px.extend(found)
+        n_frames += 1
+        with_curves += bool(found)
+    if n_frames == 0:
+        raise ValueError("no frames to estimate the distortion from")
+    if len(curves_px) < 2:
+        raise ValueError(
+            f"found {len(curves_px)} edge curves in {n_frames} frames: too few straight "
+            "structures for plumb lines"
+        )
+    working_hw = working.shape
+    curves, weights, k = _fit_distortion(
+        curves_px,
+        _working_centre(centre, hw, scale),
+        0.5 * math.hypot(*working_hw),
+        working_hw,
+        scale,
+        refine_centre=refine_centre,
+        k_max=k_max,
+        grid=grid,
+        iterations=iterations,
+    )
+    result = _distortion_result(curves, weights, k, hw, scale, "lines-frames", len(curves_px))
+    result |= {"n_frames": n_frames, "frames_with_curves": with_curves}
+    return _with_lam(result, f, hw)
