@@ -24,7 +24,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from test_inference import write_tiny_checkpoint  # noqa: E402
 from test_kitti import write_date, write_drive  # noqa: E402
 
-from experiments.slam import camera_probe, colmap, evaluate, methods, sequence  # noqa: E402
+from experiments.slam import (  # noqa: E402
+    camera_probe,
+    colmap,
+    evaluate,
+    methods,
+    sequence,
+    video_calibration,
+)
 from experiments.slam import run as slam  # noqa: E402
 from jaxcal.baselines.lines import lam_from_k_diag  # noqa: E402
 from jaxcal.camera import Camera  # noqa: E402
@@ -432,3 +439,56 @@ def test_probe_sees_other_scenes_through_the_drive_camera(tmp_path, monkeypatch)
     assert "| deepsup | drive |" in table and "| deepsup | other scenes |" in table
     with pytest.raises(ValueError, match="views must be positive, got 0"):
         camera_probe.other_scene_frames(camera, config.hw, 0)
+
+
+# ---- step (1) alone, over many drives ---------------------------------------------------------
+
+
+def test_video_calibration_errors_against_hand_derived_values():
+    truth = Camera(0.6, 0.5, 0.45, -0.3)
+    exact = video_calibration.calibration_errors(methods._fields(truth), truth, (200, 600))
+    assert all(value == 0 for value in exact.values())
+    # f 10 % long with lam scaled by 1.21: the same distortion in image units.
+    guess = {"f": 0.66, "cx": 0.51, "cy": 0.44, "lam": -0.3 * 1.21}
+    errors = video_calibration.calibration_errors(guess, truth, (200, 600))
+    assert errors["f"] == pytest.approx(0.1) and errors["f_signed"] == pytest.approx(0.1)
+    assert errors["lam_image"] == pytest.approx(0.0, abs=1e-12)
+    assert (errors["cx_px"], errors["cy_px"]) == pytest.approx((6.0, -2.0))
+    assert errors["c_px"] == pytest.approx(math.hypot(6.0, 2.0))
+    guess["lam"] = -0.3  # now too weak by 1 / 1.21 in image units
+    assert video_calibration.calibration_errors(guess, truth, (200, 600))[
+        "lam_image"
+    ] == pytest.approx(1 - 1 / 1.21)
+
+
+def test_video_calibration_draws_are_seeded_and_avoid_the_slam_drive():
+    cameras = video_calibration.draw_cameras(20, seed=3)
+    assert cameras == video_calibration.draw_cameras(20, seed=3)
+    for camera in cameras:
+        for name, (low, high) in video_calibration.CAMERA_RANGES.items():
+            assert low <= getattr(camera, name) <= high
+    seeds = video_calibration.drive_seeds(30, seed=3)
+    assert len(set(seeds)) == 30 and slam.TEST_SCENE_SEED not in seeds
+    assert all(0 <= s < 100 for s in seeds)  # the test split
+    with pytest.raises(ValueError, match="at most 99 test scenes"):
+        video_calibration.drive_seeds(100, seed=0)
+
+
+def test_video_calibration_end_to_end(tmp_path):
+    checkpoint = write_tiny_checkpoint(tmp_path / "tiny.safetensors")
+    config = video_calibration.VideoConfig(
+        drives=1, frames=6, hw=(96, 320), checkpoint=str(checkpoint)
+    )
+    results = video_calibration.evaluate_videos(config, renderer=render_stand_in)
+    slam_drive, other = results["drives"]
+    assert slam_drive["name"] == f"rendered seed {slam.TEST_SCENE_SEED}"
+    assert other["true_camera"]["f"] != slam_drive["true_camera"]["f"]  # a drawn camera
+    for drive in results["drives"]:
+        network, with_lines = drive["network"], drive["network_lines"]
+        assert network["available"] and with_lines["available"], with_lines["note"]
+        assert with_lines["calibration"]["f"] == network["calibration"]["f"]
+        assert with_lines["errors"]["f"] == network["errors"]["f"]
+        assert with_lines["calibration"]["cx"] != network["calibration"]["cx"]
+    assert results["summary"]["network_lines"]["drives"] == 2
+    table = video_calibration.markdown_table(results)
+    assert sum(line.startswith("| rendered seed") for line in table.splitlines()) == 4

@@ -141,8 +141,10 @@ def rendered_sequence(
     motion: str = "drive",
     speed_mps: float = 10.0,
     renderer=None,
+    camera: Camera | None = None,
 ) -> Sequence:
-    """Render ``n_frames`` of scene ``seed`` and distort them into :func:`study_camera`.
+    """Render ``n_frames`` of scene ``seed`` and distort them into :func:`study_camera` (or
+    ``camera``, when given, whose ``lam`` then replaces ``lam``).
 
     ``speed_mps`` is the driving speed (frames are 10 Hz: 10 m/s is 1 m a frame). ``renderer``
     defaults to ``jaxcal.scenes.render_sequence`` (same signature)."""
@@ -151,7 +153,7 @@ def rendered_sequence(
         if reason is not None:
             raise ValueError(f"cannot render the test sequence: {reason}")
         from jaxcal.scenes import render_sequence as renderer
-    camera = study_camera(lam)
+    camera = study_camera(lam) if camera is None else camera
     K_src, src_hw = source_rig(camera, hw)
     rendered = renderer(
         seed, n_frames, motion=motion, size=src_hw, K=K_src.astype(np.float32), speed_mps=speed_mps
