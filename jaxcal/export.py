@@ -12,12 +12,14 @@ The jaxcal JSON document::
      "images": [{"path": ..., "width": W, "height": H, "f": ..., "cx": ..., "cy": ...,
                  "lam": ..., "K": [[...], [...], [...]]}, ...],
      "aggregate": {"method": "median", "n": 100, "f": ..., "cx": ..., "cy": ..., "lam": ...,
-                   "K": ..., "width": W, "height": H, "spread": {...}, "alternative": {...}},
+                   "K": ..., "width": W, "height": H, "spread": {...}, "alternative": {...},
+                   "distortion": {...}},
      "skipped": [{"path": ..., "error": ...}]}
 
-``mirror_averaged`` (network estimates only), ``aggregate`` and ``skipped`` are optional; ``f``,
-``lam`` and ``K`` may be ``null`` where the method cannot estimate them (plumb lines give no focal
-length). :data:`CALIBRATION_SCHEMA` is the JSON Schema of the document;
+``mirror_averaged`` (network estimates only), ``aggregate`` and ``skipped`` are optional, and so
+is the aggregate's ``distortion`` (``--sequence-lines``: the plumb-line fit its ``lam``, ``cx``
+and ``cy`` come from, and the network's values they replace); ``f``, ``lam`` and ``K`` may be
+``null`` where the method cannot estimate them (plumb lines give no focal length). :data:`CALIBRATION_SCHEMA` is the JSON Schema of the document;
 :func:`validate_document` checks it (a small built-in validator of the keywords the schema uses,
 so no extra dependency) plus the consistency of ``K`` with ``f, cx, cy``.
 """
@@ -76,6 +78,24 @@ _AGGREGATE = {
         **_INTRINSICS,
         "spread": {"type": "object"},
         "alternative": _ESTIMATE,
+        # --sequence-lines: lam and the principal point come from a plumb-line fit, recorded
+        # here with the network's own values they replace.
+        "distortion": {
+            "type": "object",
+            "required": ["method", "k_diag", "n_frames", "n_curves", "residual_px", "network"],
+            "properties": {
+                "method": {"type": "string"},
+                "k_diag": _NUMBER,
+                "n_frames": _SIZE,
+                "n_curves": {"type": "integer", "minimum": 0},
+                "residual_px": _NUMBER,
+                "network": {
+                    "type": "object",
+                    "required": ["cx", "cy", "lam"],
+                    "properties": {"cx": _NUMBER, "cy": _NUMBER, "lam": _NUMBER_OR_NULL},
+                },
+            },
+        },
     },
 }
 CALIBRATION_SCHEMA = {
