@@ -236,3 +236,18 @@ def test_pooled_frames_reject_mixed_sizes_and_empty_input():
         lines.estimate_lambda_frames([])
     with pytest.raises(ValueError, match="too few straight structures"):
         lines.estimate_lambda_frames([np.full((188, 621), 90, np.uint8)] * 3)
+
+
+def test_dark_bars_along_the_sides_are_not_taken_for_lines():
+    # A capture card's frame (OpenCV's calibration samples have one): five dark rows at the top,
+    # a black pixel on the other sides. Their inner edges are long straight lines in the image,
+    # which would pull the fit to no distortion.
+    hw, f, lam = (480, 640), 0.9, -0.35
+    image = line_image(hw, f, lam, seed=2)
+    image[:5] = np.array([1, 7, 5, 6, 2], np.uint8)[:, None]
+    image[-1], image[:, 0], image[:, -1] = 1, 1, 1
+    assert lines._content_box(image) == (1, 5, 1, 1)
+    assert _relative_error(lines.estimate_lambda(image, f=f)["lam"], lam) < 0.10
+    curves = lines.detect_curves(image)
+    points = np.concatenate(curves)
+    assert points[:, 1].min() >= 5 + 3 - 0.5 and points[:, 0].max() <= 640 - 1 - 1 - 3 + 0.5

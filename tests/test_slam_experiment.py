@@ -492,3 +492,26 @@ def test_video_calibration_end_to_end(tmp_path):
     assert results["summary"]["network_lines"]["drives"] == 2
     table = video_calibration.markdown_table(results)
     assert sum(line.startswith("| rendered seed") for line in table.splitlines()) == 4
+
+
+def test_video_calibration_groups_a_calibrated_folder_by_camera(tmp_path):
+    from experiments.calibration.middlebury import calibration_entry, write_calibration
+
+    hw = (96, 320)
+    one, other = Camera(0.6, 0.49, 0.5, -0.3), Camera(0.8, 0.5, 0.52, -0.2)
+    entries = []
+    for index, camera in enumerate((one, other, one)):
+        name = f"view{index}.png"
+        image = np.random.default_rng(index).integers(0, 255, (*hw, 3), dtype=np.uint8)
+        assert cv2.imwrite(str(tmp_path / name), image)
+        entries.append(calibration_entry(name, hw, camera))
+    write_calibration(tmp_path, entries)
+    (group,) = video_calibration.photo_sequences(tmp_path)  # the lone view is left out
+    assert group.info["files"] == ["view0.png", "view2.png"] and group.frames.shape == (2, *hw, 3)
+    np.testing.assert_allclose(
+        [float(getattr(group.camera, n)) for n in ("f", "cx", "cy", "lam")], [0.6, 0.49, 0.5, -0.3]
+    )
+    (tmp_path / "view2.png").unlink()
+    write_calibration(tmp_path, entries[:2])
+    with pytest.raises(ValueError, match="no camera with two or more calibrated views"):
+        video_calibration.photo_sequences(tmp_path)

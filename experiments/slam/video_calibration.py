@@ -13,7 +13,8 @@ The drives: the SLAM drive itself (scene 82, KITTI's camera) and ``--drives`` mo
 test-split scenes (never trained on), each through a camera drawn at random (seeded) from
 dash-cam-like ranges (:data:`CAMERA_RANGES`), rendered at half KITTI's size as the SLAM drive
 is. With ``--kitti DIR``, KITTI's test drive with its OpenCV calibration (fitted by the division
-model) instead.
+model) instead; with ``--photos DIR``, a calibrated folder (``python -m
+experiments.calibration.chessboard``: the views of each camera are its frames) instead.
 
 The network reads each frame alone (no mirror averaging), as in the SLAM table. Errors per
 drive: ``f`` relative, the distortion in image units (``lam / f^2``, which fixes the
@@ -155,10 +156,38 @@ class VideoConfig:
     checkpoint: str | None = None
     kitti: str | None = None
     kitti_scale: float = 0.5
+    photos: str | None = None
+
+
+def photo_sequences(root) -> list[sequence.Sequence]:
+    """A calibrated folder's images grouped by camera (the same true calibration): each group
+    of at least two views is one 'video' (no poses)."""
+    from experiments.calibration.data import photos_test_set
+
+    photos = photos_test_set(root)
+    groups: dict[tuple, list[int]] = {}
+    for index, label in enumerate(photos.labels):
+        groups.setdefault(tuple(np.round(label, 9)), []).append(index)
+    out = []
+    for label, members in groups.items():
+        if len(members) < 2:
+            continue
+        names = [photos.info["files"][i] for i in members]
+        frames = np.stack([photos.images[i] for i in members])
+        name = f"{photos.info['folder']} {names[0]}..{names[-1]}"
+        info = {"kind": "photos", "files": names}
+        poses = np.zeros((len(members), 4, 4))
+        out.append(sequence.Sequence(name, frames, poses, Camera(*label), info))
+    if not out:
+        raise ValueError(f"{root}: no camera with two or more calibrated views")
+    return out
 
 
 def sequences(config: VideoConfig, renderer=None):
     """The drives, one at a time (each is rendered only when its turn comes)."""
+    if config.photos:
+        yield from photo_sequences(config.photos)
+        return
     if config.kitti:
         yield sequence.kitti_sequence(config.kitti, config.frames, scale=config.kitti_scale)
         return
@@ -209,6 +238,9 @@ def main(argv=None) -> int:
     )
     parser.add_argument("--frames", type=int, default=100, help="frames calibrated per drive")
     parser.add_argument("--seed", type=int, default=0, help="draws the scenes and cameras")
+    parser.add_argument(
+        "--photos", metavar="DIR", help="a calibrated folder: each camera's views as its frames"
+    )
     args = parser.parse_args(argv)
     if len(args.checkpoint) > 1:
         parser.error("--checkpoint: one DeepSup network")
@@ -218,6 +250,7 @@ def main(argv=None) -> int:
         seed=args.seed,
         checkpoint=args.checkpoint[0] if args.checkpoint else None,
         kitti=args.kitti,
+        photos=args.photos,
     )
     try:
         results = evaluate_videos(config)
