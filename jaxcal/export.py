@@ -19,8 +19,9 @@ The jaxcal JSON document::
 ``mirror_averaged`` (network estimates only), ``aggregate`` and ``skipped`` are optional, and so
 is the aggregate's ``distortion`` (``--sequence-lines``: the plumb-line fit its ``lam``, ``cx``
 and ``cy`` come from, and the network's values they replace); ``f``, ``lam`` and ``K`` may be
-``null`` where the method cannot estimate them (plumb lines give no focal length). :data:`CALIBRATION_SCHEMA` is the JSON Schema of the document;
-:func:`validate_document` checks it (a small built-in validator of the keywords the schema uses,
+``null`` where the method cannot estimate them (plumb lines give no focal length).
+:data:`CALIBRATION_SCHEMA` is the JSON Schema of the document; :func:`validate_document` checks
+it (a small built-in validator of the keywords the schema uses,
 so no extra dependency) plus the consistency of ``K`` with ``f, cx, cy``.
 """
 

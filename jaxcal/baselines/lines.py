@@ -106,6 +106,19 @@ def _split_runs(keep: np.ndarray) -> list[slice]:
     return [slice(a, b) for a, b in zip(starts, stops, strict=True)]
 
 
+def _content_box(gray: np.ndarray, *, dark: float = 32.0, flat: float = 6.0):
+    """``(left, top, right, bottom)``: how many rows or columns of uniform dark bars (a capture
+    card's frame, letterboxing) each side of the image has, at most a quarter of it."""
+
+    def leading(lines: np.ndarray) -> int:
+        bar = (lines.mean(axis=1) < dark) & (lines.std(axis=1) < flat)
+        limit = len(lines) // 4
+        return limit if bar[:limit].all() else int(np.argmin(bar[:limit]))
+
+    values = gray.astype(np.float32)
+    return leading(values.T), leading(values), leading(values.T[::-1]), leading(values[::-1])
+
+
 def detect_curves(
     gray: np.ndarray,
     *,
@@ -113,13 +126,22 @@ def detect_curves(
     corner_angle: float = 15.0,
     corner_window: int = 5,
     canny: tuple[float, float] = (40.0, 120.0),
+    border: int = 3,
 ) -> list[np.ndarray]:
     """Edge curves of a grayscale uint8 image: a list of ``(n, 2)`` float pixel ``(x, y)``.
 
     Each edge pixel belongs to at most one curve; curves are split at corners, and those shorter
-    than ``min_length`` times the image diagonal are dropped."""
+    than ``min_length`` times the image diagonal are dropped. Edge pixels within ``border``
+    pixels of the picture's frame (the image's sides, or the inner edge of dark bars along them)
+    are left out: the frame is straight in the image whatever the lens, and its long lines
+    would pull the fit to no distortion."""
     blurred = cv2.GaussianBlur(gray, (0, 0), 1.0)
     edges = cv2.Canny(blurred, canny[0], canny[1], L2gradient=True)
+    left, top, right, bottom = _content_box(gray)
+    height, width = gray.shape
+    frame = np.ones(gray.shape, bool)
+    frame[top + border : height - bottom - border, left + border : width - right - border] = False
+    edges[frame] = 0
     subpixel = _subpixel_offsets(blurred.astype(np.float32))
     contours, _ = cv2.findContours(edges, cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE)
     min_points = max(8, int(min_length * math.hypot(*gray.shape)))
