@@ -131,16 +131,17 @@ def detect_curves(
     """Edge curves of a grayscale uint8 image: a list of ``(n, 2)`` float pixel ``(x, y)``.
 
     Each edge pixel belongs to at most one curve; curves are split at corners, and those shorter
-    than ``min_length`` times the image diagonal are dropped. Edge pixels within ``border``
-    pixels of the picture's frame (the image's sides, or the inner edge of dark bars along them)
-    are left out: the frame is straight in the image whatever the lens, and its long lines
-    would pull the fit to no distortion."""
+    than ``min_length`` times the image diagonal are dropped. Where dark bars run along a side
+    (a capture card's frame, letterboxing), edge pixels within ``border`` pixels of their inner
+    edge are left out: that edge is straight in the image whatever the lens, and its long lines
+    would pull the fit to no distortion. A side without bars keeps its edge pixels (they belong
+    to the scene, and the image's rim is where the distortion shows most)."""
     blurred = cv2.GaussianBlur(gray, (0, 0), 1.0)
     edges = cv2.Canny(blurred, canny[0], canny[1], L2gradient=True)
-    left, top, right, bottom = _content_box(gray)
+    left, top, right, bottom = (bars + border if bars else 0 for bars in _content_box(gray))
     height, width = gray.shape
     frame = np.ones(gray.shape, bool)
-    frame[top + border : height - bottom - border, left + border : width - right - border] = False
+    frame[top : height - bottom, left : width - right] = False
     edges[frame] = 0
     subpixel = _subpixel_offsets(blurred.astype(np.float32))
     contours, _ = cv2.findContours(edges, cv2.RETR_LIST, cv2.CHAIN_APPROX_NONE)
