@@ -32,6 +32,16 @@ def write_outputs(out: Path, results: dict, table: str) -> None:
     (out / "results.json").write_text(json.dumps(json_ready(results), indent=1) + "\n")
 
 
+def publish(out: Path, prog: str, argv: list[str], results: dict, markdown_table) -> dict:
+    """``results`` headed by the command line that made them (``prog`` and ``argv``), written to
+    ``out`` with ``markdown_table(results)``, which is printed too; returns them."""
+    results = {"command": f"{prog} " + " ".join(argv)} | results
+    table = markdown_table(results)
+    write_outputs(out, results, table)
+    print(table, end="")
+    return results
+
+
 def experiment_parser(prog: str, description: str, *, out: Path, quick: str, kitti: str):
     """The arguments both experiments take: ``--out``, ``--quick``, ``--checkpoint`` (repeatable)
     and ``--kitti DIR``."""

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.calibration.report import experiment_parser, write_outputs
+from experiments.calibration.report import experiment_parser, publish
 from experiments.slam import methods, sequence
 from experiments.slam import run as slam
 
@@ -156,11 +156,8 @@ def main(argv=None) -> int:
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 1
-    results = {"command": "python -m experiments.slam.camera_probe " + " ".join(argv)} | results
     results["config"] = dataclasses.asdict(config)
-    table = markdown_table(results)
-    write_outputs(args.out, results, table)
-    print(table, end="")
+    publish(args.out, parser.prog, argv, results, markdown_table)
     return 0
 
 

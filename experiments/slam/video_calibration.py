@@ -32,7 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.calibration.report import experiment_parser, write_outputs
+from experiments.calibration.report import experiment_parser, publish
 from experiments.slam import methods, sequence
 from experiments.slam import run as slam
 from jaxcal.camera import Camera
@@ -257,12 +257,7 @@ def main(argv=None) -> int:
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 1
-    results = {
-        "command": "python -m experiments.slam.video_calibration " + " ".join(argv)
-    } | results
-    table = markdown_table(results)
-    write_outputs(args.out, results, table)
-    print(table, end="")
+    publish(args.out, parser.prog, argv, results, markdown_table)
     return 0
 
 

@@ -483,10 +483,17 @@ def camera_for_undistortion(result: dict, hw: tuple[int, int], f: float | None =
     return Camera(f, result["cx"], result["cy"], lam_from_k_diag(result["k_diag"], f, hw))
 
 
+def _image_curves(image, max_side: int, min_length: float):
+    """``(curves in working pixels, the image's hw, the working copy's hw, its scale)``."""
+    gray = _grayscale(image)
+    working, scale = _working_image(gray, max_side)
+    return detect_curves(working, min_length=min_length), gray.shape, working.shape, scale
+
+
 def _fit_distortion(
     curves_px: list[np.ndarray],
-    centre_work: np.ndarray,
-    radius_work: float,
+    centre: tuple[float, float] | None,
+    hw: tuple[int, int],
     working_hw: tuple[int, int],
     scale: float,
     *,
@@ -496,9 +503,14 @@ def _fit_distortion(
     iterations: int,
 ):
     """Plumb-line fit of ``k`` (and the centre) to curves in working pixels: the grid search,
-    then rounds of merging collinear pieces and dropping curves that stay bent. Returns
-    ``(curves, weights, k)``; ``curves.centre`` is the (refined) centre. ``scale`` is the
-    working copy's size over the image's."""
+    then rounds of merging collinear pieces and dropping curves that stay bent. ``centre`` is in
+    the image's pixels (``None``: its centre), ``scale`` the working copy's size over the
+    image's. Returns ``(curves, weights, k)``; ``curves.centre`` is the (refined) centre, in
+    working pixels."""
+    # Pixel centres map as x' = (x + 0.5) s - 0.5 between the image and its working copy.
+    centre_px = np.array([(hw[1] - 1) / 2, (hw[0] - 1) / 2]) if centre is None else centre
+    centre_work = (np.asarray(centre_px, np.float64) + 0.5) * scale - 0.5
+    radius_work = 0.5 * math.hypot(*working_hw)
     curves = _CurveSet(curves_px, centre_work, radius_work)
     weights = np.ones(len(curves_px))
     scale_px = _INITIAL_SCALE_PX * scale
@@ -535,12 +547,6 @@ def _distortion_result(curves, weights, k, hw, scale, method: str, n_candidates:
         "n_points": int(curves.counts[kept].sum()),
         "residual_px": float(np.sqrt(np.average(residual, weights=curves.counts[kept])) / scale),
     }
-
-
-def _working_centre(centre, hw, scale) -> np.ndarray:
-    # Pixel centres map as x' = (x + 0.5) s - 0.5 between the image and its working copy.
-    centre_px = np.array([(hw[1] - 1) / 2, (hw[0] - 1) / 2]) if centre is None else centre
-    return (np.asarray(centre_px, np.float64) + 0.5) * scale - 0.5
 
 
 def _with_lam(result: dict, f: float | None, hw) -> dict:
@@ -587,29 +593,19 @@ def estimate_lambda(
     Raises:
       ValueError: a malformed or tiny image, or too few curves to judge straightness.
     """
-    gray = _grayscale(image)
-    hw = gray.shape
-    working, scale = _working_image(gray, max_side)
-    curves_px = detect_curves(working, min_length=min_length)
+    curves_px, hw, working_hw, scale = _image_curves(image, max_side, min_length)
     if len(curves_px) < 2:
         raise ValueError(
             f"found {len(curves_px)} edge curves: too few straight structures for plumb lines"
         )
     curves, weights, k = _fit_distortion(
-        curves_px,
-        _working_centre(centre, hw, scale),
-        0.5 * math.hypot(*working.shape),
-        working.shape,
-        scale,
-        refine_centre=refine_centre,
-        k_max=k_max,
-        grid=grid,
-        iterations=iterations,
-    )
+        curves_px, centre, hw, working_hw, scale, refine_centre=refine_centre, k_max=k_max,
+        grid=grid, iterations=iterations,
+    )  # fmt: skip
     method = "lines+ovp" if vanishing_points else "lines"
     result = _distortion_result(curves, weights, k, hw, scale, method, len(curves_px))
     if vanishing_points:
-        result["f"] = _focal_from_vanishing_points(curves, k, weights > 0, working.shape)
+        result["f"] = _focal_from_vanishing_points(curves, k, weights > 0, working_hw)
     return _with_lam(result, f if f is not None else result["f"], hw)
 
 
@@ -647,17 +643,15 @@ def estimate_lambda_frames(
     Raises:
       ValueError: no frames, frames of different sizes, or too few curves over all of them.
     """
-    curves_px, hw, scale, n_frames, with_curves = [], None, 1.0, 0, 0
+    curves_px, hw, n_frames, with_curves = [], None, 0, 0
     for index, frame in enumerate(frames):
-        gray = _grayscale(frame)
-        if hw is not None and gray.shape != hw:
+        found, frame_hw, working_hw, scale = _image_curves(frame, max_side, min_length)
+        if hw is not None and frame_hw != hw:
             raise ValueError(
-                f"frame {index} is {gray.shape[1]}x{gray.shape[0]} pixels, the first "
+                f"frame {index} is {frame_hw[1]}x{frame_hw[0]} pixels, the first "
                 f"{hw[1]}x{hw[0]}: plumb lines pool frames of one camera"
             )
-        hw = gray.shape
-        working, scale = _working_image(gray, max_side)
-        found = detect_curves(working, min_length=min_length)
+        hw = frame_hw
         curves_px.extend(found)
         n_frames += 1
         with_curves += bool(found)
@@ -668,18 +662,10 @@ def estimate_lambda_frames(
             f"found {len(curves_px)} edge curves in {n_frames} frames: too few straight "
             "structures for plumb lines"
         )
-    working_hw = working.shape
     curves, weights, k = _fit_distortion(
-        curves_px,
-        _working_centre(centre, hw, scale),
-        0.5 * math.hypot(*working_hw),
-        working_hw,
-        scale,
-        refine_centre=refine_centre,
-        k_max=k_max,
-        grid=grid,
-        iterations=iterations,
-    )
+        curves_px, centre, hw, working_hw, scale, refine_centre=refine_centre, k_max=k_max,
+        grid=grid, iterations=iterations,
+    )  # fmt: skip
     result = _distortion_result(curves, weights, k, hw, scale, "lines-frames", len(curves_px))
     result |= {"n_frames": n_frames, "frames_with_curves": with_curves}
     return _with_lam(result, f, hw)
