@@ -15,6 +15,11 @@ distortion and the principal point (the distortion centre) from one plumb-line f
 of the aggregated frames pooled (:func:`jaxcal.baselines.lines.estimate_lambda_frames`): a
 hundred frames of one camera pin both far better than the network's per-frame medians do.
 
+``--method fused`` is the network with each image's ``lam`` fused with that image's plumb lines
+(:func:`jaxcal.fusion.fuse_with_lines`: a weighted geometric mean, the lines weighing more the
+more straight curves the view has); ``f`` and the principal point stay the network's. Each
+image's record keeps the two readings and the weight under ``fusion``.
+
 ``--method lines`` uses the hand-crafted plumb-line estimator instead of the network: it gives
 the distortion and, with ``lines+ovp``, the focal length from orthogonal vanishing points; plain
 ``lines`` reports ``f`` (and ``lam``, which is measured in units of ``f``) as unknown unless
@@ -46,7 +51,8 @@ IMAGE_SUFFIXES = frozenset(
 VIDEO_SUFFIXES = frozenset(
     {".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv", ".flv", ".ts"}
 )
-METHODS = ("network", "lines", "lines+ovp")
+METHODS = ("network", "fused", "lines", "lines+ovp")
+NETWORK_METHODS = ("network", "fused")
 DEFAULT_FPS = 30.0
 # Frames shown one line each on the terminal; beyond this only the summary.
 _LISTED_FRAMES = 20
@@ -167,8 +173,26 @@ def iter_frames(sources: list[Source], *, every: int, max_frames: int | None, on
 # ---- estimators -------------------------------------------------------------------------
 
 
-def _network_records(predictor, frames: Iterator[Frame], *, batch_size: int, on_error):
-    """The JSON record of every frame, predicted in batches of equal-shaped frames.
+def _fused_record(image: np.ndarray, record: dict) -> dict:
+    """A network ``record`` of ``image`` with ``lam`` fused with the image's plumb lines."""
+    from jaxcal.export import calibration_record
+    from jaxcal.fusion import fuse_with_lines
+
+    camera = {name: record[name] for name in ("f", "cx", "cy")}
+    fusion = fuse_with_lines(image, **camera, lam=record["lam"])
+    hw = image.shape[:2]
+    return {
+        "path": record["path"],
+        **calibration_record(hw, **camera, lam=fusion["lam"]),
+        "fusion": {key: fusion[key] for key in ("network_lam", "lines_lam", "n_curves", "weight")},
+    }
+
+
+def _network_records(
+    predictor, frames: Iterator[Frame], *, batch_size: int, on_error, fuse: bool = False
+):
+    """The JSON record of every frame, predicted in batches of equal-shaped frames (``fuse``:
+    with ``lam`` fused with the frame's plumb lines, :func:`_fused_record`).
 
     Full batches have ``batch_size`` frames and the rest go one by one, so each image shape
     compiles the network at most twice."""
@@ -187,7 +211,8 @@ def _network_records(predictor, frames: Iterator[Frame], *, batch_size: int, on_
             fields = [np.asarray(getattr(cameras, n)) for n in ("f", "cx", "cy", "lam")]
             for i, frame in enumerate(group):
                 camera = type(cameras)(*(values[i] for values in fields))
-                yield {"path": frame.name, **camera_record(frame.image.shape[:2], camera)}
+                record = {"path": frame.name, **camera_record(frame.image.shape[:2], camera)}
+                yield _fused_record(frame.image, record) if fuse else record
 
     for frame in frames:
         try:
@@ -482,8 +507,10 @@ def _check_arguments(parser: argparse.ArgumentParser, args) -> None:
         parser.error(f"--focal must be a positive f_px / W, got {args.focal}")
     if args.alpha is not None and args.undistort is None:
         parser.error("--alpha needs --undistort DIR")
-    if args.sequence_lines and args.method != "network":
-        parser.error("--sequence-lines refines the network's aggregate: it needs --method network")
+    if args.sequence_lines and args.method not in NETWORK_METHODS:
+        parser.error(
+            "--sequence-lines refines the network's aggregate: it needs --method network or fused"
+        )
 
 
 class _Errors:
@@ -567,7 +594,13 @@ def _calibrate_all(args, sources, predictor, errors, progress) -> list[dict]:
     """The JSON record of every readable input frame, in order."""
     frames = iter_frames(sources, every=args.every, max_frames=args.max_frames, on_error=errors)
     if predictor is not None:
-        estimates = _network_records(predictor, frames, batch_size=args.batch_size, on_error=errors)
+        estimates = _network_records(
+            predictor,
+            frames,
+            batch_size=args.batch_size,
+            on_error=errors,
+            fuse=args.method == "fused",
+        )
     else:
         estimates = _lines_records(frames, method=args.method, focal=args.focal, on_error=errors)
     records = []
@@ -685,7 +718,7 @@ def run(args) -> int:
     errors = _Errors(args.skip_errors)
     enable_compilation_cache()
     predictor = None
-    if args.method == "network":
+    if args.method in NETWORK_METHODS:
         from jaxcal.inference import load_predictor
 
         predictor = load_predictor(args.checkpoint, mirror=args.mirror)

@@ -17,9 +17,11 @@ The jaxcal JSON document::
      "skipped": [{"path": ..., "error": ...}]}
 
 ``mirror_averaged`` (network estimates only), ``aggregate`` and ``skipped`` are optional, and so
-is the aggregate's ``distortion`` (``--sequence-lines``: the plumb-line fit its ``lam``, ``cx``
-and ``cy`` come from, and the network's values they replace); ``f``, ``lam`` and ``K`` may be
-``null`` where the method cannot estimate them (plumb lines give no focal length).
+are an image's ``fusion`` (``--method fused``: the network's and the plumb lines' ``lam``, the
+number of straight curves and the lines' weight) and the aggregate's ``distortion``
+(``--sequence-lines``: the plumb-line fit its ``lam``, ``cx`` and ``cy`` come from, and the
+network's values they replace); ``f``, ``lam`` and ``K`` may be ``null`` where the method cannot
+estimate them (plumb lines give no focal length).
 :data:`CALIBRATION_SCHEMA` is the JSON Schema of the document; :func:`validate_document` checks
 it (a small built-in validator of the keywords the schema uses,
 so no extra dependency) plus the consistency of ``K`` with ``f, cx, cy``.
@@ -61,7 +63,23 @@ _INTRINSICS = {
 _IMAGE = {
     "type": "object",
     "required": ["path", "width", "height", "f", "cx", "cy", "lam", "K"],
-    "properties": {"path": {"type": "string"}, "width": _SIZE, "height": _SIZE, **_INTRINSICS},
+    "properties": {
+        "path": {"type": "string"},
+        "width": _SIZE,
+        "height": _SIZE,
+        **_INTRINSICS,
+        # --method fused: the two readings lam was fused from, and the lines' weight.
+        "fusion": {
+            "type": "object",
+            "required": ["network_lam", "lines_lam", "n_curves", "weight"],
+            "properties": {
+                "network_lam": _NUMBER,
+                "lines_lam": _NUMBER_OR_NULL,
+                "n_curves": {"type": "integer", "minimum": 0},
+                "weight": {"type": "number", "minimum": 0, "maximum": 1},
+            },
+        },
+    },
 }
 _ESTIMATE = {
     "type": "object",

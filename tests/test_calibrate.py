@@ -225,6 +225,35 @@ def test_sequence_lines_take_distortion_and_centre_from_pooled_plumb_lines(
     assert (K[0, 2], K[1, 2]) == pytest.approx((aggregate["cx"] * 621, aggregate["cy"] * 188))
 
 
+def test_fused_method_fuses_each_image_lam_with_its_plumb_lines(tmp_path, capsys, checkpoint):
+    from jaxcal.fusion import fuse_lam
+
+    gray = line_image(HW, 0.8, -0.3, seed=2)
+    image = _write_png(tmp_path / "lines.png", np.repeat(gray[..., None], 3, 2))
+    flat = _write_png(tmp_path / "flat.png", np.full((*HW, 3), 90, np.uint8))
+    common = (image, flat, "--checkpoint", checkpoint, "--json", "-", "--quiet")
+    code, out, err = _run(capsys, *common)
+    assert code == 0, err
+    network = json.loads(out)["images"]
+    code, out, err = _run(capsys, *common, "--method", "fused")
+    assert code == 0, err
+    document = export.validate_document(json.loads(out))
+    assert document["method"] == "fused"
+    fused_lines, fused_flat = document["images"]
+    for fused, alone in zip(document["images"], network, strict=True):
+        assert {k: fused[k] for k in ("f", "cx", "cy", "K")} == {
+            k: alone[k] for k in ("f", "cx", "cy", "K")
+        }
+        assert fused["fusion"]["network_lam"] == pytest.approx(alone["lam"], rel=1e-6)
+    record = fused_lines["fusion"]
+    assert record["n_curves"] > 0 and record["lines_lam"] < 0
+    expected = fuse_lam(record["network_lam"], record["lines_lam"], record["n_curves"])
+    assert (fused_lines["lam"], record["weight"]) == pytest.approx(expected)
+    # No curves on a flat image: the network's lam, unweighted.
+    assert fused_flat["fusion"]["lines_lam"] is None and fused_flat["fusion"]["weight"] == 0
+    assert fused_flat["lam"] == pytest.approx(network[1]["lam"], rel=1e-6)
+
+
 def test_sequence_lines_needs_a_sequence_and_the_network(tmp_path, capsys, checkpoint):
     image = _write_png(tmp_path / "a.png", np.repeat(line_image(HW, 0.8, -0.3)[..., None], 3, 2))
     code, _, err = _run(capsys, image, "--checkpoint", checkpoint, "--sequence-lines")

@@ -13,6 +13,7 @@ COLOURS = {
     "deepsup": "tab:blue",
     "multitask": "tab:cyan",
     "handcrafted": "tab:orange",
+    "deepsup_fused": "tab:purple",
     "constant": "tab:gray",
 }
 PANELS = (("lam", r"\lambda"), ("f", "f"), ("cx", "c_x"), ("cy", "c_y"))

@@ -6,6 +6,10 @@ vanishing points the focal length, and with it ``lam``; the principal point is t
 (not estimated). An image without enough curves, or without a pair of orthogonal vanishing
 points, has no ``f`` and no ``lam`` (``NaN``).
 
+'DeepSup + plumb lines' is DeepSup's camera with its ``lam`` fused with the view's plumb lines
+(:func:`jaxcal.fusion.fuse_with_lines`, ``python -m jaxcal.calibrate --method fused``): ``f`` and
+the principal point stay the network's.
+
 'Constant' is the floor every method must beat: the centre of each synthesis range for every
 image, which is also what an untrained network predicts (``jaxcal.models``).
 """
@@ -18,8 +22,12 @@ import numpy as np
 
 from experiments.calibration.networks import MODEL_LABELS, Network, predict_parameters
 
-METHODS = ("deepsup", "multitask", "handcrafted", "constant")
-LABELS = MODEL_LABELS | {"handcrafted": "HandCrafted+OVP", "constant": "Constant (range centres)"}
+METHODS = ("deepsup", "multitask", "deepsup_fused", "handcrafted", "constant")
+LABELS = MODEL_LABELS | {
+    "deepsup_fused": "DeepSup + plumb lines (lam fused)",
+    "handcrafted": "HandCrafted+OVP",
+    "constant": "Constant (range centres)",
+}
 
 
 def constant_parameters(n_images: int) -> np.ndarray:
@@ -58,6 +66,18 @@ def handcrafted_parameters(images) -> tuple[np.ndarray, dict]:
     return np.asarray(rows, np.float64).reshape(-1, 4), counts
 
 
+def fused_parameters(images, predictions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``(predictions with lam fused with each view's plumb lines, the lines' weights)``."""
+    from jaxcal.fusion import fuse_with_lines
+
+    fused = np.array(predictions, np.float64)
+    weights = np.zeros(len(fused))
+    for i in range(len(fused)):
+        result = fuse_with_lines(images[i], *fused[i])
+        fused[i, 3], weights[i] = result["lam"], result["weight"]
+    return fused, weights
+
+
 def predict(method: str, networks: dict[str, Network], images, *, batch: int = 8) -> dict:
     """``{"available", "note", "predictions" (N, 4) or None, "seconds"}`` for one method."""
     started = time.perf_counter()
@@ -80,13 +100,17 @@ def predict(method: str, networks: dict[str, Network], images, *, batch: int = 8
             "predictions": constant_parameters(len(images)),
             "seconds": time.perf_counter() - started,
         }
-    network = networks[method]
+    network = networks["deepsup" if method == "deepsup_fused" else method]
     if network.predictor is None:
         return {"available": False, "note": network.reason, "predictions": None, "seconds": 0.0}
     predictions = predict_parameters(network.predictor, images, batch=batch)
+    note = f"checkpoint {network.checkpoint}"
+    if method == "deepsup_fused":
+        predictions, weights = fused_parameters(images, predictions)
+        note += f"; lines' weight in log |lam|: median {np.median(weights):.2f}"
     return {
         "available": True,
-        "note": f"checkpoint {network.checkpoint}",
+        "note": note,
         "predictions": predictions,
         "seconds": time.perf_counter() - started,
     }

@@ -1,0 +1,103 @@
+"""The network's lam fused with one view's plumb lines (jaxcal.fusion), and the fit of the
+spreads that weigh them (experiments.calibration.fusion)."""
+
+import math
+
+import numpy as np
+import pytest
+from test_lines import line_image
+
+from experiments.calibration import fusion as fusion_experiment
+from jaxcal import fusion
+
+
+def test_equal_spreads_give_the_geometric_mean():
+    # The lines' spread 0.1 at every n_curves, equal to the network's: weight one half.
+    lam, weight = fusion.fuse_lam(-0.2, -0.8, 10, network_spread=0.1, table=((1, 0.1), (50, 0.1)))
+    assert weight == pytest.approx(0.5)
+    assert lam == pytest.approx(-0.4)
+
+
+def test_inverse_variance_weight_by_hand():
+    # The lines' spread halfway from 2 (n = 0) to 0 (n = 8) at n = 4 is 1, the network's 0.5:
+    # weight 0.25 / (0.25 + 1) = 0.2.
+    table = ((0, 2.0), (8, 0.0))
+    weight = fusion.lines_weight(4, network_spread=0.5, table=table)
+    assert weight == pytest.approx(0.2)
+    lam, got = fusion.fuse_lam(-0.1, -0.5, 4, network_spread=0.5, table=table)
+    assert got == pytest.approx(0.2)
+    assert lam == pytest.approx(-math.exp(0.2 * math.log(0.5) + 0.8 * math.log(0.1)))
+
+
+def test_more_straight_curves_weigh_the_lines_more():
+    weights = [fusion.lines_weight(n) for n in range(0, 200)]
+    assert all(0.0 < w < 1.0 for w in weights)
+    assert weights == sorted(weights) and weights[0] < 0.05
+    # Held at the table's ends.
+    last_count, last_spread = fusion.LINES_LOG_SPREAD[-1]
+    spread = fusion.NETWORK_LOG_SPREAD
+    assert weights[-1] == pytest.approx(spread**2 / (spread**2 + last_spread**2))
+    assert fusion.lines_log_spread(10 * last_count) == last_spread
+
+
+@pytest.mark.parametrize(
+    "network_lam, lines_lam", [(-0.3, 0.2), (-0.3, 0.0), (-0.3, None), (0.0, -0.4)]
+)
+def test_not_both_barrel_keeps_the_network(network_lam, lines_lam):
+    assert fusion.fuse_lam(network_lam, lines_lam, 50) == (network_lam, 0.0)
+
+
+def test_non_finite_readings_are_refused():
+    with pytest.raises(ValueError, match="lines_lam must be finite"):
+        fusion.fuse_lam(-0.3, float("nan"), 30)
+    with pytest.raises(ValueError, match="network_lam must be finite"):
+        fusion.fuse_lam(float("inf"), -0.3, 30)
+
+
+def test_a_view_of_straight_lines_pulls_lam_towards_the_truth():
+    hw, f, lam = (240, 720), 0.7, -0.45
+    image = np.repeat(line_image(hw, f, lam, seed=3)[..., None], 3, 2)
+    network_lam = -0.15  # a network reading a third of the truth
+    result = fusion.fuse_with_lines(image, f, 0.5 - 0.5 / hw[1], 0.5 - 0.5 / hw[0], network_lam)
+    assert result["n_curves"] >= 10
+    assert result["lines_lam"] == pytest.approx(lam, rel=0.1)
+    expected, weight = fusion.fuse_lam(network_lam, result["lines_lam"], result["n_curves"])
+    assert (result["lam"], result["weight"]) == (expected, weight)
+    assert abs(result["lam"] - lam) < abs(network_lam - lam)
+
+
+def test_a_view_without_curves_keeps_the_network():
+    flat = np.full((120, 360, 3), 128, np.uint8)
+    result = fusion.fuse_with_lines(flat, 0.8, 0.5, 0.5, -0.3)
+    assert result == {
+        "lam": -0.3,
+        "network_lam": -0.3,
+        "lines_lam": None,
+        "n_curves": 0,
+        "weight": 0.0,
+    }
+
+
+def test_log_errors_count_a_wrong_sign_as_infinite():
+    errors = fusion_experiment.log_errors([-0.2, 0.1, -0.4, 0.0], [-0.4, -0.4, -0.4, -0.4])
+    assert errors[0] == pytest.approx(math.log(2))
+    assert np.isinf(errors[1]) and errors[2] == 0.0 and np.isinf(errors[3])
+
+
+def test_non_increasing_fit_pools_violators_by_hand():
+    fitted = fusion_experiment.non_increasing([2.0, 0.4, 0.3, 0.2, 0.35, 0.3], [1, 1, 1, 2, 1, 1])
+    # (0.2 x2, 0.35) pool to 0.25, which is below 0.3 still; then (0.25 x3, 0.3) to 0.2625.
+    assert fitted == pytest.approx([2.0, 0.4, 0.3, 0.2625, 0.2625, 0.2625])
+    assert fusion_experiment.non_increasing([3.0, 2.0, 1.0], [1, 1, 1]).tolist() == [3, 2, 1]
+
+
+def test_spread_table_bins_by_curves_and_caps_failures():
+    n = np.array([1.0, 2, 3, 10, 11, 12, 20, 21, 22])
+    errors = np.array([np.inf, np.inf, 0.1, 0.5, 0.4, 0.6, 0.3, 0.7, 0.2])
+    law = fusion_experiment.spread_table(n, errors, bins=3)
+    assert [row["views"] for row in law["bins"]] == [3, 3, 3]
+    assert [row["n_curves_mean"] for row in law["bins"]] == [2.0, 11.0, 21.0]
+    assert np.isinf(law["bins"][0]["median_log_error"])
+    assert law["table"] == [(2.0, fusion_experiment.FAILED_SPREAD), (11.0, 0.5), (21.0, 0.3)]
+    with pytest.raises(ValueError, match="need at least two"):
+        fusion_experiment.spread_table(n[:1], errors[:1], bins=3)
