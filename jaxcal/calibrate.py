@@ -15,10 +15,13 @@ distortion and the principal point (the distortion centre) from one plumb-line f
 of the aggregated frames pooled (:func:`jaxcal.baselines.lines.estimate_lambda_frames`): a
 hundred frames of one camera pin both far better than the network's per-frame medians do.
 
-``--method fused`` is the network with each image's ``lam`` fused with that image's plumb lines
-(:func:`jaxcal.fusion.fuse_with_lines`: a weighted geometric mean, the lines weighing more the
-more straight curves the view has); ``f`` and the principal point stay the network's. Each
-image's record keeps the two readings and the weight under ``fusion``.
+The default method, ``fused``, is the network with each image's ``lam`` fused with that image's
+plumb lines (:func:`jaxcal.fusion.fuse_with_lines`: a weighted geometric mean, the lines weighing
+more the more straight curves the view has; about 0.3 s more an image on a CPU); ``f`` and the
+principal point stay the network's. Each image's record keeps the two readings and the weight
+under ``fusion``. On the held-out synthetic views and on both real calibrated sets it reads the
+distortion better than the network alone (experiments/calibration/README.md, "Network and plumb
+lines fused"); ``--method network`` is the network alone.
 
 ``--method lines`` uses the hand-crafted plumb-line estimator instead of the network: it gives
 the distortion and, with ``lines+ovp``, the focal length from orthogonal vanishing points; plain
@@ -439,7 +442,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--checkpoint",
         help="training workdir, orbax checkpoint or .safetensors model (default: the shipped one)",
     )
-    parser.add_argument("--method", choices=METHODS, default="network")
+    parser.add_argument(
+        "--method",
+        choices=METHODS,
+        default="fused",
+        help="fused (default): the network, each image's lam fused with its plumb lines; "
+        "network: the network alone; lines, lines+ovp: the hand-crafted baseline",
+    )
     parser.add_argument(
         "--no-mirror",
         dest="mirror",

@@ -96,7 +96,7 @@ def test_images_to_json_yaml_and_undistortion_round_trip(tmp_path, capsys, check
         str(folder / "a.png"),
         str(folder / "b" / "second.png"),
     ]
-    assert document["checkpoint"] == checkpoint and document["method"] == "network"
+    assert document["checkpoint"] == checkpoint and document["method"] == "fused"
     aggregate = document["aggregate"]
     assert aggregate["n"] == 2 and aggregate["alternative"]["method"] == "huber"
     expected_f = np.median([r["f"] for r in document["images"]])
@@ -126,7 +126,7 @@ def test_estimates_are_mirror_averaged_unless_no_mirror(tmp_path, capsys, checkp
         out_json = tmp_path / f"mirror-{mirror}.json"
         code, _, err = _run(
             capsys, tmp_path / "a.png", "--checkpoint", checkpoint, "--json", out_json, "--quiet",
-            *flags,
+            "--method", "network", *flags,
         )  # fmt: skip
         assert code == 0, err
         document = export.read_json(out_json)
@@ -232,10 +232,10 @@ def test_fused_method_fuses_each_image_lam_with_its_plumb_lines(tmp_path, capsys
     image = _write_png(tmp_path / "lines.png", np.repeat(gray[..., None], 3, 2))
     flat = _write_png(tmp_path / "flat.png", np.full((*HW, 3), 90, np.uint8))
     common = (image, flat, "--checkpoint", checkpoint, "--json", "-", "--quiet")
-    code, out, err = _run(capsys, *common)
+    code, out, err = _run(capsys, *common, "--method", "network")
     assert code == 0, err
     network = json.loads(out)["images"]
-    code, out, err = _run(capsys, *common, "--method", "fused")
+    code, out, err = _run(capsys, *common)  # fused: the default
     assert code == 0, err
     document = export.validate_document(json.loads(out))
     assert document["method"] == "fused"
