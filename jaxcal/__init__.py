@@ -23,6 +23,7 @@ _EXPORTS = {
     "sample_cameras": "jaxcal.synth",
     "synthesize": "jaxcal.synth",
     "load_predictor": "jaxcal.inference",
+    "fuse_with_lines": "jaxcal.fusion",
 }
 
 __all__ = sorted(_EXPORTS)

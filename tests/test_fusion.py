@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 from test_lines import line_image
 
+import jaxcal
 from experiments.calibration import fusion as fusion_experiment
 from jaxcal import fusion
 
@@ -58,7 +59,8 @@ def test_a_view_of_straight_lines_pulls_lam_towards_the_truth():
     hw, f, lam = (240, 720), 0.7, -0.45
     image = np.repeat(line_image(hw, f, lam, seed=3)[..., None], 3, 2)
     network_lam = -0.15  # a network reading a third of the truth
-    result = fusion.fuse_with_lines(image, f, 0.5 - 0.5 / hw[1], 0.5 - 0.5 / hw[0], network_lam)
+    # Through the public name, as users call it.
+    result = jaxcal.fuse_with_lines(image, f, 0.5 - 0.5 / hw[1], 0.5 - 0.5 / hw[0], network_lam)
     assert result["n_curves"] >= 10
     assert result["lines_lam"] == pytest.approx(lam, rel=0.1)
     expected, weight = fusion.fuse_lam(network_lam, result["lines_lam"], result["n_curves"])
