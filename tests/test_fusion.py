@@ -103,3 +103,27 @@ def test_spread_table_bins_by_curves_and_caps_failures():
     assert law["table"] == [(2.0, fusion_experiment.FAILED_SPREAD), (11.0, 0.5), (21.0, 0.3)]
     with pytest.raises(ValueError, match="need at least two"):
         fusion_experiment.spread_table(n[:1], errors[:1], bins=3)
+
+
+def test_spread_experiment_end_to_end_on_line_images(tmp_path):
+    from test_inference import write_tiny_checkpoint
+
+    from experiments.calibration.data import TestSet
+
+    hw, f = (120, 360), 0.8
+    lams = [-0.1, -0.2, -0.3, -0.4, -0.5, -0.6]
+    images = np.stack(
+        [np.repeat(line_image(hw, f, lam, seed=i)[..., None], 3, 2) for i, lam in enumerate(lams)]
+    )
+    labels = np.array([[f, 0.5, 0.5, lam] for lam in lams])
+    test_set = TestSet("lines", images, labels, {"kind": "test"})
+    predictor = jaxcal.load_predictor(write_tiny_checkpoint(tmp_path / "tiny.safetensors"))
+    results = fusion_experiment.run(predictor, test_set, bins=2)
+    views = results["views"]
+    assert results["test_set"]["views"] == len(lams)
+    np.testing.assert_array_equal(views["true_lam"], lams)
+    expected = fusion_experiment.log_errors(views["network_lam"], lams)
+    np.testing.assert_allclose(views["network_log_error"], expected)
+    assert results["network_spread"] == pytest.approx(np.median(expected))
+    assert [row["views"] for row in results["lines_law"]["bins"]] == [3, 3]
+    assert "jaxcal.fusion table" in fusion_experiment.markdown(results)
