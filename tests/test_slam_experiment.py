@@ -489,9 +489,15 @@ def test_video_calibration_end_to_end(tmp_path):
         assert with_lines["calibration"]["f"] == network["calibration"]["f"]
         assert with_lines["errors"]["f"] == network["errors"]["f"]
         assert with_lines["calibration"]["cx"] != network["calibration"]["cx"]
+        # Fusing touches lam only: the medians of f and the principal point stay the network's.
+        fused = drive["network_fused"]
+        assert fused["available"] and "fused" in fused["note"]
+        for name in ("f", "cx", "cy"):
+            assert fused["calibration"][name] == network["calibration"][name]
     assert results["summary"]["network_lines"]["drives"] == 2
+    assert results["summary"]["network_fused"]["drives"] == 2
     table = video_calibration.markdown_table(results)
-    assert sum(line.startswith("| rendered seed") for line in table.splitlines()) == 4
+    assert sum(line.startswith("| rendered seed") for line in table.splitlines()) == 6
 
 
 def test_video_calibration_groups_a_calibrated_folder_by_camera(tmp_path):

@@ -150,7 +150,12 @@ def division_spec(camera: Camera, hw, *, refine: bool = False) -> CameraSpec:
     return CameraSpec("SIMPLE_DIVISION", tuple(camera.colmap_params(hw)), refine=refine)
 
 
-def network_method(network: Network, frames: np.ndarray, calib_frames: int) -> Method:
+def network_method(
+    network: Network, frames: np.ndarray, calib_frames: int, *, fuse: bool = False
+) -> Method:
+    """The network's per-parameter median over the first ``calib_frames`` frames; ``fuse``:
+    each frame's ``lam`` fused with its plumb lines first (``jaxcal.calibrate``'s default)."""
+    from experiments.calibration.methods import fused_parameters
     from jaxcal.export import camera_record
     from jaxcal.inference import aggregate_records
 
@@ -160,10 +165,14 @@ def network_method(network: Network, frames: np.ndarray, calib_frames: int) -> M
     hw = frames.shape[1:3]
     used = frames[:calib_frames]
     rows = predict_parameters(network.predictor, used)
+    if fuse:
+        rows, _ = fused_parameters(used, rows)
     records = [camera_record(hw, Camera(*row)) for row in rows]
     aggregate = aggregate_records(records, first=len(records), method="median")
     camera = Camera(*(aggregate[n] for n in ("f", "cx", "cy", "lam")))
     note = f"median over the first {len(used)} frames of {network.checkpoint}"
+    if fuse:
+        note += ", each frame's lam fused with its plumb lines"
     calibration = _fields(camera) | {"spread": aggregate["spread"]}
     return Method(
         network.model, division_spec(camera, hw), calibration, note, time.perf_counter() - started

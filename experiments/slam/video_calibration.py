@@ -1,9 +1,12 @@
 """``python -m experiments.slam.video_calibration``: step (1) alone, on many drives.
 
-A video's calibration two ways, over its first ``--frames`` frames:
+A video's calibration three ways, over its first ``--frames`` frames:
 
 - ``network``: DeepSup on each frame, the per-parameter median (the paper's procedure; the SLAM
   table's ``deepsup`` row);
+- ``network, lam fused per frame``: the same, with each frame's ``lam`` fused with its own plumb
+  lines before the median (:func:`jaxcal.fusion.fuse_with_lines`; ``python -m jaxcal.calibrate``'s
+  default method);
 - ``network + lines``: the same ``f``, with the distortion and its centre (the principal point)
   from one plumb-line fit to the curves of all those frames pooled
   (:func:`jaxcal.baselines.lines.estimate_lambda_frames`; the ``deepsup_lines`` row,
@@ -42,8 +45,12 @@ DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "video_calibration"
 # to narrower, principal points over the training box, barrel distortion across the paper's
 # KITTI value (-0.39).
 CAMERA_RANGES = {"f": (0.5, 0.9), "cx": (0.45, 0.55), "cy": (0.45, 0.55), "lam": (-0.5, -0.1)}
-WAYS = ("network", "network_lines")
-LABELS = {"network": "network", "network_lines": "network + lines"}
+WAYS = ("network", "network_fused", "network_lines")
+LABELS = {
+    "network": "network",
+    "network_fused": "network, lam fused per frame",
+    "network_lines": "network + lines",
+}
 
 
 def draw_cameras(n: int, seed: int) -> list[Camera]:
@@ -82,11 +89,12 @@ def calibration_errors(calibration: dict, truth: Camera, hw: tuple[int, int]) ->
 
 
 def calibrate_drive(network, seq: sequence.Sequence, frames: int) -> dict:
-    """Both ways on the first ``frames`` frames of ``seq``, with their errors."""
+    """Every way on the first ``frames`` frames of ``seq``, with their errors."""
     row = methods.network_method(network, seq.frames, frames)
+    fused = methods.network_method(network, seq.frames, frames, fuse=True)
     with_lines = methods.network_lines_method(row, seq.frames, frames)
     out = {"name": seq.name, "true_camera": methods._fields(seq.camera), "hw": list(seq.hw)}
-    for way, method in zip(WAYS, (row, with_lines), strict=True):
+    for way, method in zip(WAYS, (row, fused, with_lines), strict=True):
         if method.calibration is None:
             out[way] = {"available": False, "note": method.note}
             continue
