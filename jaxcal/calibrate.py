@@ -177,18 +177,13 @@ def iter_frames(sources: list[Source], *, every: int, max_frames: int | None, on
 
 
 def _fused_record(image: np.ndarray, record: dict) -> dict:
-    """A network ``record`` of ``image`` with ``lam`` fused with the image's plumb lines."""
-    from jaxcal.export import calibration_record
+    """A network ``record`` of ``image`` with ``lam`` fused with the image's plumb lines (``K``
+    does not depend on ``lam``: the rest of the record stands)."""
     from jaxcal.fusion import fuse_with_lines
 
-    camera = {name: record[name] for name in ("f", "cx", "cy")}
-    fusion = fuse_with_lines(image, **camera, lam=record["lam"])
-    hw = image.shape[:2]
-    return {
-        "path": record["path"],
-        **calibration_record(hw, **camera, lam=fusion["lam"]),
-        "fusion": {key: fusion[key] for key in ("network_lam", "lines_lam", "n_curves", "weight")},
-    }
+    fusion = fuse_with_lines(image, *(record[name] for name in ("f", "cx", "cy", "lam")))
+    kept = ("network_lam", "lines_lam", "n_curves", "weight")
+    return {**record, "lam": fusion["lam"], "fusion": {key: fusion[key] for key in kept}}
 
 
 def _network_records(
