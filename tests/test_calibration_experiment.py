@@ -279,6 +279,42 @@ def test_predictions_pad_the_last_batch_and_keep_the_order(loaded):
 # ---- end to end -----------------------------------------------------------------------------
 
 
+def test_fused_method_reuses_deepsups_predictions_instead_of_running_it_again(loaded):
+    from experiments.calibration import methods
+
+    images = np.stack([cv2.resize(i, OUT_HW[::-1]) for i in LineSource(2).images])
+    deepsup = methods.predict("deepsup", loaded, images, batch=2)
+    alone = methods.predict("deepsup_fused", loaded, images, batch=2)
+    reused = methods.predict("deepsup_fused", loaded, images, batch=2, earlier={"deepsup": deepsup})
+    np.testing.assert_allclose(reused["predictions"], alone["predictions"], rtol=1e-5)
+    np.testing.assert_array_equal(reused["predictions"][:, :3], deepsup["predictions"][:, :3])
+    # With DeepSup's result given, the network is not asked again: an unloaded one still fuses
+    # the given rows (and leaves them as they were).
+    given = dict(deepsup, predictions=deepsup["predictions"] * [2.0, 1.0, 1.0, 1.0])
+    unloaded = {"deepsup": networks.Network("deepsup", None, None, "not loaded")}
+    fused = methods.predict("deepsup_fused", unloaded, images, earlier={"deepsup": given})
+    assert fused["available"]
+    np.testing.assert_array_equal(fused["predictions"][:, 0], 2.0 * deepsup["predictions"][:, 0])
+    assert not methods.predict("deepsup_fused", unloaded, images)["available"]
+
+
+def test_video_medians_share_one_network_pass(loaded):
+    from experiments.slam import methods as slam_methods
+
+    frames = np.stack([cv2.resize(i, OUT_HW[::-1]) for i in LineSource(3).images])
+    network = loaded["deepsup"]
+    predicted = slam_methods.network_predictions(network, frames, 2)
+    assert predicted[0].shape == (2, 4)
+    for fuse in (False, True):
+        again = slam_methods.network_method(network, frames, 2, fuse=fuse)
+        shared = slam_methods.network_method(network, frames, 2, fuse=fuse, predicted=predicted)
+        for name in ("f", "cx", "cy", "lam"):
+            assert shared.calibration[name] == pytest.approx(again.calibration[name], rel=1e-5)
+    with pytest.raises(ValueError, match="3 rows for 2 frames"):
+        rows = np.concatenate([predicted[0], predicted[0][:1]])
+        slam_methods.network_method(network, frames, 2, predicted=(rows, 0.0))
+
+
 def test_run_end_to_end_on_synthetic_and_kitti(tmp_path, checkpoint, kitti_root):
     config = calibration.CalibrationConfig(
         variants=2,

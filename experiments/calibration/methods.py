@@ -78,8 +78,13 @@ def fused_parameters(images, predictions: np.ndarray) -> tuple[np.ndarray, np.nd
     return fused, weights
 
 
-def predict(method: str, networks: dict[str, Network], images, *, batch: int = 8) -> dict:
-    """``{"available", "note", "predictions" (N, 4) or None, "seconds"}`` for one method."""
+def predict(
+    method: str, networks: dict[str, Network], images, *, batch: int = 8, earlier=None
+) -> dict:
+    """``{"available", "note", "predictions" (N, 4) or None, "seconds"}`` for one method.
+
+    ``earlier``: the results of methods already run on the same ``images``, by key;
+    ``deepsup_fused`` fuses DeepSup's predictions from it rather than running DeepSup again."""
     started = time.perf_counter()
     if method == "handcrafted":
         predictions, counts = handcrafted_parameters(images)
@@ -100,17 +105,30 @@ def predict(method: str, networks: dict[str, Network], images, *, batch: int = 8
             "predictions": constant_parameters(len(images)),
             "seconds": time.perf_counter() - started,
         }
-    network = networks["deepsup" if method == "deepsup_fused" else method]
+    if method == "deepsup_fused":
+        return _fused_prediction(networks, images, batch, (earlier or {}).get("deepsup"))
+    network = networks[method]
     if network.predictor is None:
         return {"available": False, "note": network.reason, "predictions": None, "seconds": 0.0}
-    predictions = predict_parameters(network.predictor, images, batch=batch)
-    note = f"checkpoint {network.checkpoint}"
-    if method == "deepsup_fused":
-        predictions, weights = fused_parameters(images, predictions)
-        note += f"; lines' weight in log |lam|: median {np.median(weights):.2f}"
     return {
         "available": True,
-        "note": note,
-        "predictions": predictions,
+        "note": f"checkpoint {network.checkpoint}",
+        "predictions": predict_parameters(network.predictor, images, batch=batch),
         "seconds": time.perf_counter() - started,
+    }
+
+
+def _fused_prediction(networks: dict[str, Network], images, batch: int, deepsup) -> dict:
+    """DeepSup's result (``deepsup``, or run now when ``None``) with each view's ``lam`` fused."""
+    if deepsup is None:
+        deepsup = predict("deepsup", networks, images, batch=batch)
+    if not deepsup["available"]:
+        return deepsup
+    started = time.perf_counter()
+    predictions, weights = fused_parameters(images, deepsup["predictions"])
+    return {
+        "available": True,
+        "note": f"{deepsup['note']}; lines' weight in log |lam|: median {np.median(weights):.2f}",
+        "predictions": predictions,
+        "seconds": deepsup["seconds"] + time.perf_counter() - started,
     }

@@ -84,9 +84,12 @@ def check_config(config: CalibrationConfig) -> CalibrationConfig:
 
 def evaluate(test_set: data.TestSet, networks, config: CalibrationConfig) -> dict:
     """Every method on one test set: availability, per-image errors, summary."""
-    rows = {}
+    rows, done = {}, {}
     for key in config.methods:
-        predicted = methods.predict(key, networks, test_set.images, batch=config.batch)
+        predicted = methods.predict(
+            key, networks, test_set.images, batch=config.batch, earlier=done
+        )
+        done[key] = predicted
         row = {
             "label": methods.LABELS[key],
             "available": predicted["available"],

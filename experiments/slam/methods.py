@@ -150,11 +150,28 @@ def division_spec(camera: Camera, hw, *, refine: bool = False) -> CameraSpec:
     return CameraSpec("SIMPLE_DIVISION", tuple(camera.colmap_params(hw)), refine=refine)
 
 
+def network_predictions(network: Network, frames: np.ndarray, calib_frames: int):
+    """The network's ``(f, cx, cy, lam)`` rows for the first ``calib_frames`` frames and the
+    seconds they took (``None`` without a network)."""
+    if network.predictor is None:
+        return None
+    started = time.perf_counter()
+    rows = predict_parameters(network.predictor, frames[:calib_frames])
+    return rows, time.perf_counter() - started
+
+
 def network_method(
-    network: Network, frames: np.ndarray, calib_frames: int, *, fuse: bool = False
+    network: Network,
+    frames: np.ndarray,
+    calib_frames: int,
+    *,
+    fuse: bool = False,
+    predicted: tuple[np.ndarray, float] | None = None,
 ) -> Method:
     """The network's per-parameter median over the first ``calib_frames`` frames; ``fuse``:
-    each frame's ``lam`` fused with its plumb lines first (``jaxcal.calibrate``'s default)."""
+    each frame's ``lam`` fused with its plumb lines first (``jaxcal.calibrate``'s default).
+    ``predicted``: :func:`network_predictions` of the same frames, reused rather than run
+    again (its seconds count in the row's)."""
     from experiments.calibration.methods import fused_parameters
     from jaxcal.export import camera_record
     from jaxcal.inference import aggregate_records
@@ -162,9 +179,11 @@ def network_method(
     if network.predictor is None:
         return Method(network.model, None, None, network.reason)
     started = time.perf_counter()
+    rows, predict_seconds = predicted or network_predictions(network, frames, calib_frames)
     hw = frames.shape[1:3]
     used = frames[:calib_frames]
-    rows = predict_parameters(network.predictor, used)
+    if len(rows) != len(used):
+        raise ValueError(f"predicted has {len(rows)} rows for {len(used)} frames")
     if fuse:
         rows, _ = fused_parameters(used, rows)
     records = [camera_record(hw, Camera(*row)) for row in rows]
@@ -174,9 +193,8 @@ def network_method(
     if fuse:
         note += ", each frame's lam fused with its plumb lines"
     calibration = _fields(camera) | {"spread": aggregate["spread"]}
-    return Method(
-        network.model, division_spec(camera, hw), calibration, note, time.perf_counter() - started
-    )
+    seconds = predict_seconds + time.perf_counter() - started
+    return Method(network.model, division_spec(camera, hw), calibration, note, seconds)
 
 
 def refined_method(

@@ -90,8 +90,10 @@ def calibration_errors(calibration: dict, truth: Camera, hw: tuple[int, int]) ->
 
 def calibrate_drive(network, seq: sequence.Sequence, frames: int) -> dict:
     """Every way on the first ``frames`` frames of ``seq``, with their errors."""
-    row = methods.network_method(network, seq.frames, frames)
-    fused = methods.network_method(network, seq.frames, frames, fuse=True)
+    # One network pass serves both medians.
+    predicted = methods.network_predictions(network, seq.frames, frames)
+    row = methods.network_method(network, seq.frames, frames, predicted=predicted)
+    fused = methods.network_method(network, seq.frames, frames, fuse=True, predicted=predicted)
     with_lines = methods.network_lines_method(row, seq.frames, frames)
     out = {"name": seq.name, "true_camera": methods._fields(seq.camera), "hw": list(seq.hw)}
     for way, method in zip(WAYS, (row, fused, with_lines), strict=True):
