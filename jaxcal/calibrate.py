@@ -10,10 +10,16 @@ M-estimate beside it and each parameter's spread. ``--undistort DIR`` writes und
 all-source-pixels (1)) and their calibration (``DIR/calibration.json``, ``lam = 0``).
 ``--export FILE`` writes OpenCV YAML, ORB-SLAM2/3 YAML or COLMAP ``cameras.txt``.
 
-``--sequence-lines`` (a sequence, the network) keeps the network's focal length and takes the
-distortion and the principal point (the distortion centre) from one plumb-line fit to the curves
-of the aggregated frames pooled (:func:`jaxcal.baselines.lines.estimate_lambda_frames`): a
-hundred frames of one camera pin both far better than the network's per-frame medians do.
+For a sequence the default method keeps the network's focal length and takes the distortion
+and the principal point (the distortion centre) from one plumb-line fit to the curves of the
+aggregated frames pooled (:func:`jaxcal.baselines.lines.estimate_lambda_frames`): a hundred
+frames of one camera pin both far better than the network's per-frame medians do (over 26
+rendered drives and two real cameras the distortion in image units was closer on 26 of the 28,
+the principal point on 23; experiments/slam/README.md, "Step (1) alone"). Frames with fewer
+than :data:`MIN_POOLED_CURVES` straight curves keep the per-frame aggregate (the reason under
+the aggregate's ``lines_failed``). ``--sequence-lines`` asks for the fit with ``--method
+network`` too, and makes its failure an error; ``--no-sequence-lines`` keeps the per-frame
+aggregate.
 
 The default method, ``fused``, is the network with each image's ``lam`` fused with that image's
 plumb lines (:func:`jaxcal.fusion.fuse_with_lines`: a weighted geometric mean, the lines weighing
@@ -473,9 +479,11 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument(
         "--sequence-lines",
-        action="store_true",
+        action=argparse.BooleanOptionalAction,
+        default=None,
         help="the sequence's distortion and principal point from plumb lines pooled over the "
-        "aggregated frames (the focal length stays the network's)",
+        "aggregated frames (the focal length stays the network's); on by default with --method "
+        "fused, where frames with too few straight curves keep the per-frame aggregate",
     )
     parser.add_argument("--every", type=int, default=1, metavar="N", help="keep every N-th frame")
     parser.add_argument("--max-frames", type=int, metavar="N", help="at most N frames per video")
@@ -511,7 +519,7 @@ def _check_arguments(parser: argparse.ArgumentParser, args) -> None:
         parser.error(f"--focal must be a positive f_px / W, got {args.focal}")
     if args.alpha is not None and args.undistort is None:
         parser.error("--alpha needs --undistort DIR")
-    if args.sequence_lines and args.method not in NETWORK_METHODS:
+    if args.sequence_lines is True and args.method not in NETWORK_METHODS:
         parser.error(
             "--sequence-lines refines the network's aggregate: it needs --method network or fused"
         )
@@ -636,6 +644,40 @@ def plumb_line_aggregate(aggregate: dict, frames) -> dict:
     }
 
 
+# The default pools a sequence's plumb lines only from this many straight curves on. On 8
+# rendered drives the fit to 4 frames (100-169 curves) put the principal point 18 px off in the
+# median against the network median's 12, the fit to 8 frames (231-323) 5 px against 13; the two
+# drives of those with fewer than 300 curves were the two where it stayed behind
+# (experiments/slam/README.md, "How many frames the plumb lines need").
+MIN_POOLED_CURVES = 300
+
+
+def _pools_lines(args) -> bool:
+    """``--sequence-lines``, or by default the ``fused`` method's reading of a sequence."""
+    return args.method == "fused" if args.sequence_lines is None else args.sequence_lines
+
+
+def _lines_aggregate(args, sources, records: list[dict], aggregate: dict) -> dict:
+    """:func:`plumb_line_aggregate` of the aggregated frames. By default (no
+    ``--sequence-lines``) frames the plumb lines cannot read keep the per-frame aggregate, with
+    the reason under ``lines_failed``; asked for, that is an error."""
+    frames = _aggregated_frames(args, sources, records, aggregate)
+    try:
+        pooled = plumb_line_aggregate(aggregate, frames)
+    except ValueError as error:
+        if args.sequence_lines:
+            raise
+        return {**aggregate, "lines_failed": str(error)}
+    fit = pooled["distortion"]
+    if args.sequence_lines is None and fit["n_curves"] < MIN_POOLED_CURVES:
+        reason = (
+            f"{fit['n_curves']} straight curves in {fit['n_frames']} frames, fewer than the "
+            f"{MIN_POOLED_CURVES} the plumb lines are pooled from by default"
+        )
+        return {**aggregate, "lines_failed": reason}
+    return pooled
+
+
 def _aggregated_frames(args, sources, records: list[dict], aggregate: dict):
     """The images of the records ``aggregate`` was taken over, read again, in order."""
     wanted = {record["path"] for record in records[: aggregate["n"]]}
@@ -670,6 +712,8 @@ def _print_summary(console, records: list[dict], aggregate: dict | None) -> None
                 f"{fit['n_frames']} frames, {fit['residual_px']:.2g} px rms (the network's: "
                 f"lam {network['lam']:+.3f}, c ({network['cx']:.3f}, {network['cy']:.3f}))"
             )
+        if "lines_failed" in aggregate:
+            console.print(f"  lam and c per frame: no plumb-line fit ({aggregate['lines_failed']})")
 
 
 def _export(args, sources, records, aggregate, console) -> None:
@@ -736,9 +780,8 @@ def run(args) -> int:
     aggregate = None
     if args.sequence or any(s.kind == "video" for s in sources):
         aggregate = aggregate_records(records, first=args.sequence_frames, method=args.aggregate)
-        if args.sequence_lines:
-            frames = _aggregated_frames(args, sources, records, aggregate)
-            aggregate = plumb_line_aggregate(aggregate, frames)
+        if _pools_lines(args):
+            aggregate = _lines_aggregate(args, sources, records, aggregate)
     elif args.sequence_lines:
         raise ValueError("--sequence-lines needs a sequence: pass --sequence or a video")
     document = calibration_document(

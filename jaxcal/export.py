@@ -19,9 +19,10 @@ The jaxcal JSON document::
 ``mirror_averaged`` (network estimates only), ``aggregate`` and ``skipped`` are optional, and so
 are an image's ``fusion`` (``--method fused``: the network's and the plumb lines' ``lam``, the
 number of straight curves and the lines' weight) and the aggregate's ``distortion``
-(``--sequence-lines``: the plumb-line fit its ``lam``, ``cx`` and ``cy`` come from, and the
-network's values they replace); ``f``, ``lam`` and ``K`` may be ``null`` where the method cannot
-estimate them (plumb lines give no focal length).
+(a sequence with ``--method fused`` or ``--sequence-lines``: the plumb-line fit its ``lam``,
+``cx`` and ``cy`` come from, and the network's values they replace) or, where that fit could not
+read the frames, ``lines_failed`` (why); ``f``, ``lam`` and ``K`` may be ``null`` where the
+method cannot estimate them (plumb lines give no focal length).
 :data:`CALIBRATION_SCHEMA` is the JSON Schema of the document; :func:`validate_document` checks
 it (a small built-in validator of the keywords the schema uses,
 so no extra dependency) plus the consistency of ``K`` with ``f, cx, cy``.
@@ -97,6 +98,9 @@ _AGGREGATE = {
         **_INTRINSICS,
         "spread": {"type": "object"},
         "alternative": _ESTIMATE,
+        # The default pooled plumb-line fit could not read the frames: why (the aggregate is
+        # then the per-frame one).
+        "lines_failed": {"type": "string"},
         # --sequence-lines: lam and the principal point come from a plumb-line fit, recorded
         # here with the network's own values they replace.
         "distortion": {

@@ -200,18 +200,28 @@ def test_sequence_lines_take_distortion_and_centre_from_pooled_plumb_lines(
     tmp_path, capsys, checkpoint
 ):
     hw, f, lam, centre = (188, 621), 0.6, -0.39, (0.47 * 621, 0.54 * 188)
-    for seed in range(4):
+    for seed in range(5):  # about 380 curves: enough for the default to pool them
         gray = _supersampled_line_image(hw, f, lam, seed=seed, centre=centre)
         _write_png(tmp_path / "frames" / f"{seed}.png", np.repeat(gray[..., None], 3, 2))
     common = (tmp_path / "frames", "--checkpoint", checkpoint, "--sequence", "--json", "-")
-    code, out, err = _run(capsys, *common, "--quiet")
+    code, out, err = _run(capsys, *common, "--quiet", "--no-sequence-lines")
     assert code == 0, err
     network = json.loads(out)["aggregate"]
-    code, out, err = _run(capsys, *common, "--sequence-lines")
+    assert "distortion" not in network and "lines_failed" not in network
+    code, out, err = _run(capsys, *common)  # the fused method pools the lines by default
     assert code == 0, err
     aggregate = export.validate_document(json.loads(out))["aggregate"]
+    # Asked for, with the network alone: the same fit (it depends on the frames and on f, which
+    # the per-frame fusion leaves alone).
+    code, out, err = _run(capsys, *common, "--method", "network", "--sequence-lines")
+    assert code == 0, err
+    asked = json.loads(out)["aggregate"]
+    assert {k: asked[k] for k in ("f", "cx", "cy", "lam")} == {
+        k: aggregate[k] for k in ("f", "cx", "cy", "lam")
+    }
     fit = aggregate["distortion"]
-    assert fit["method"] == "lines-frames" and fit["n_frames"] == 4
+    assert fit["method"] == "lines-frames" and fit["n_frames"] == 5
+    assert fit["n_curves"] >= calibrate.MIN_POOLED_CURVES
     assert fit["network"] == {k: network[k] for k in ("cx", "cy", "lam")}
     # The focal length stays the (tiny, untrained) network's; lam is the lines' k in its units.
     assert aggregate["f"] == network["f"]
@@ -252,6 +262,36 @@ def test_fused_method_fuses_each_image_lam_with_its_plumb_lines(tmp_path, capsys
     # No curves on a flat image: the network's lam, unweighted.
     assert fused_flat["fusion"]["lines_lam"] is None and fused_flat["fusion"]["weight"] == 0
     assert fused_flat["lam"] == pytest.approx(network[1]["lam"], rel=1e-6)
+
+
+def test_sequence_without_straight_curves_keeps_the_per_frame_aggregate(
+    tmp_path, capsys, checkpoint
+):
+    for seed in range(2):
+        _write_png(tmp_path / "frames" / f"{seed}.png", np.full((*HW, 3), 90 + seed, np.uint8))
+    common = (tmp_path / "frames", "--checkpoint", checkpoint, "--sequence", "--json", "-")
+    code, out, err = _run(capsys, *common, "--quiet")
+    assert code == 0, err
+    document = export.validate_document(json.loads(out))
+    aggregate = document["aggregate"]
+    assert "too few straight structures" in aggregate["lines_failed"]
+    assert "distortion" not in aggregate
+    assert aggregate["lam"] == pytest.approx(np.median([r["lam"] for r in document["images"]]))
+    code, _, err = _run(capsys, *common, "--sequence-lines")
+    _one_line_error(code, err, "too few straight structures")
+    # A handful of curves (blob edges on smooth frames) is below the default's threshold; asked
+    # for, the fit is used all the same.
+    for seed in range(2):
+        _write_png(tmp_path / "smooth" / f"{seed}.png", _smooth_image(HW, seed + 1))
+    common = (tmp_path / "smooth", "--checkpoint", checkpoint, "--sequence", "--json", "-")
+    code, out, err = _run(capsys, *common, "--quiet")
+    assert code == 0, err
+    aggregate = export.validate_document(json.loads(out))["aggregate"]
+    n_curves = int(aggregate["lines_failed"].split()[0])
+    assert 0 < n_curves < calibrate.MIN_POOLED_CURVES and "distortion" not in aggregate
+    code, out, err = _run(capsys, *common, "--quiet", "--sequence-lines")
+    assert code == 0, err
+    assert json.loads(out)["aggregate"]["distortion"]["n_curves"] == n_curves
 
 
 def test_sequence_lines_needs_a_sequence_and_the_network(tmp_path, capsys, checkpoint):

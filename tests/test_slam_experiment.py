@@ -500,6 +500,49 @@ def test_video_calibration_end_to_end(tmp_path):
     assert sum(line.startswith("| rendered seed") for line in table.splitlines()) == 6
 
 
+def test_frames_spread_evenly_with_both_ends():
+    from experiments.slam.lines_frames import evenly_spaced
+
+    assert evenly_spaced(100, 1).tolist() == [0]
+    assert evenly_spaced(100, 2).tolist() == [0, 99]
+    assert evenly_spaced(9, 5).tolist() == [0, 2, 4, 6, 8]
+    assert evenly_spaced(5, 5).tolist() == [0, 1, 2, 3, 4]
+    with pytest.raises(ValueError, match="cannot take 6 of 5"):
+        evenly_spaced(5, 6)
+
+
+def test_lines_frames_end_to_end(tmp_path):
+    from experiments.slam import lines_frames
+
+    checkpoint = write_tiny_checkpoint(tmp_path / "tiny.safetensors")
+    config = video_calibration.VideoConfig(
+        drives=1, frames=6, hw=(96, 320), checkpoint=str(checkpoint)
+    )
+    results = lines_frames.evaluate(config, (1, 6), renderer=render_stand_in)
+    assert [len(d["rows"]) for d in results["drives"]] == [2, 2]
+    for drive in results["drives"]:
+        one, six = drive["rows"]
+        assert (one["frames"], six["frames"]) == (1, 6)
+        assert 0 < one["n_curves"] < six["n_curves"]  # pooling adds every frame's curves
+        assert six["lines"]["c_px"] >= 0 and six["network"]["lam_image"] >= 0
+    # The six-frame rows are video_calibration's "network" and "network + lines" ways.
+    videos = video_calibration.evaluate_videos(config, renderer=render_stand_in)
+    for drive, video in zip(results["drives"], videos["drives"], strict=True):
+        six = drive["rows"][1]
+        for name in ("lam_image", "c_px"):
+            assert six["network"][name] == pytest.approx(abs(video["network"]["errors"][name]))
+            assert six["lines"][name] == pytest.approx(
+                abs(video["network_lines"]["errors"][name]), rel=1e-6, abs=1e-9
+            )
+    summary = results["summary"][1]
+    assert summary["read"] == 2 and summary["frames"] == 6
+    assert summary["lines_c_px"] == pytest.approx(
+        np.median([d["rows"][1]["lines"]["c_px"] for d in results["drives"]])
+    )
+    table = lines_frames.markdown_table(results)
+    assert table.count("| rendered seed") == 4
+
+
 def test_video_calibration_groups_a_calibrated_folder_by_camera(tmp_path):
     from experiments.calibration.middlebury import calibration_entry, write_calibration
 

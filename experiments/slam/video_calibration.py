@@ -211,16 +211,23 @@ def sequences(config: VideoConfig, renderer=None):
         )
 
 
-def evaluate_videos(config: VideoConfig, *, renderer=None) -> dict:
+def deepsup_network(config: VideoConfig):
+    """The DeepSup network of ``config.checkpoint`` (the shipped one without); an error without
+    one."""
     from experiments.calibration.networks import load_networks
 
-    if config.frames < 2 or config.drives < 0:
-        raise ValueError(f"need at least 2 frames and 0 drives, got {config}")
-    started = time.perf_counter()
     checkpoints = () if config.checkpoint is None else (config.checkpoint,)
     network = load_networks(checkpoints)["deepsup"]
     if network.predictor is None:
         raise ValueError(f"no DeepSup network: {network.reason}")
+    return network
+
+
+def evaluate_videos(config: VideoConfig, *, renderer=None) -> dict:
+    if config.frames < 2 or config.drives < 0:
+        raise ValueError(f"need at least 2 frames and 0 drives, got {config}")
+    started = time.perf_counter()
+    network = deepsup_network(config)
     drives = [calibrate_drive(network, seq, config.frames) for seq in sequences(config, renderer)]
     return {
         "checkpoint": network.checkpoint,
@@ -233,35 +240,53 @@ def evaluate_videos(config: VideoConfig, *, renderer=None) -> dict:
     }
 
 
-def main(argv=None) -> int:
-    argv = sys.argv[1:] if argv is None else list(argv)
+def drives_parser(prog: str, description: str, *, out: Path, quick: str, drives: int, frames: str):
+    """The arguments of the experiments over :func:`sequences`' drives."""
     parser = experiment_parser(
-        "python -m experiments.slam.video_calibration",
-        "A video's calibration from DeepSup's per-frame median, and with the distortion and "
-        "principal point of plumb lines pooled over the same frames, on many rendered drives.",
-        out=DEFAULT_OUT,
-        quick="two drives of 30 frames",
+        prog,
+        description,
+        out=out,
+        quick=quick,
         kitti="KITTI Raw root: its test drive (2011_10_03_drive_0027) instead of rendered ones",
     )
     parser.add_argument(
-        "--drives", type=int, default=8, help="rendered drives besides the SLAM one"
+        "--drives", type=int, default=drives, help="rendered drives besides the SLAM one"
     )
-    parser.add_argument("--frames", type=int, default=100, help="frames calibrated per drive")
+    parser.add_argument("--frames", type=int, default=100, help=frames)
     parser.add_argument("--seed", type=int, default=0, help="draws the scenes and cameras")
-    parser.add_argument(
-        "--photos", metavar="DIR", help="a calibrated folder: each camera's views as its frames"
-    )
-    args = parser.parse_args(argv)
+    return parser
+
+
+def parsed_config(parser, args) -> VideoConfig:
+    """``args`` of :func:`drives_parser` (``--quick``: one more drive, 30 frames)."""
     if len(args.checkpoint) > 1:
         parser.error("--checkpoint: one DeepSup network")
-    config = VideoConfig(
+    return VideoConfig(
         drives=1 if args.quick else args.drives,
         frames=30 if args.quick else args.frames,
         seed=args.seed,
         checkpoint=args.checkpoint[0] if args.checkpoint else None,
         kitti=args.kitti,
-        photos=args.photos,
+        photos=getattr(args, "photos", None),
     )
+
+
+def main(argv=None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = drives_parser(
+        "python -m experiments.slam.video_calibration",
+        "A video's calibration from DeepSup's per-frame median, and with the distortion and "
+        "principal point of plumb lines pooled over the same frames, on many rendered drives.",
+        out=DEFAULT_OUT,
+        quick="two drives of 30 frames",
+        drives=8,
+        frames="frames calibrated per drive",
+    )
+    parser.add_argument(
+        "--photos", metavar="DIR", help="a calibrated folder: each camera's views as its frames"
+    )
+    args = parser.parse_args(argv)
+    config = parsed_config(parser, args)
     try:
         results = evaluate_videos(config)
     except ValueError as error:
