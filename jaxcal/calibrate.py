@@ -23,7 +23,7 @@ aggregate.
 
 The default method, ``fused``, is the network with each image's ``lam`` fused with that image's
 plumb lines (:func:`jaxcal.fusion.fuse_with_lines`: a weighted geometric mean, the lines weighing
-more the more straight curves the view has; about 0.3 s more an image on a CPU); ``f`` and the
+more the more straight curves the view has; about 0.1 s more an image on a CPU); ``f`` and the
 principal point stay the network's. Each image's record keeps the two readings and the weight
 under ``fusion``. On the held-out synthetic views and on both real calibrated sets it reads the
 distortion better than the network alone (experiments/calibration/README.md, "Network and plumb

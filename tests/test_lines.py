@@ -147,6 +147,27 @@ def test_two_pieces_of_one_line_that_merge_into_one_curve():
     assert result["residual_px"] < 0.5
 
 
+def test_merging_in_blocks_joins_the_same_curves_as_all_pairs_at_once(monkeypatch):
+    """The pairwise collinearity tests run a block of curves at a time; blocks of 7 (pairs
+    across block boundaries everywhere) give the merge of one block holding every curve."""
+    image = line_image((240, 720), 0.8, -0.4, seed=3)
+    found = lines.detect_curves(image)
+    curves = lines._CurveSet(found, np.array([359.5, 119.5]), 0.5 * math.hypot(240, 720))
+    # The per-curve segment sums are np.bincount's.
+    values = np.random.default_rng(0).normal(size=len(curves.points))
+    np.testing.assert_allclose(
+        curves.per_curve_sum(values), np.bincount(curves.ids, values), rtol=1e-12, atol=1e-12
+    )
+    merged = {}
+    for block in (7, len(found)):
+        monkeypatch.setattr(lines, "_MERGE_BLOCK", block)
+        merged[block] = lines._merge_collinear(curves, -0.15)
+    assert len(merged[7]) < len(found)  # some pieces were joined
+    assert len(merged[7]) == len(merged[len(found)])
+    for a, b in zip(merged[7], merged[len(found)], strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
 def test_refines_an_off_centre_distortion_centre():
     hw, f, lam = (480, 640), 0.8, -0.5
     centre = (0.53 * 640, 0.46 * 480)

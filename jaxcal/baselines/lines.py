@@ -53,6 +53,9 @@ _SCALE_PER_NOISE = 2.0
 _INLIER_PER_NOISE = 3.0
 _MIN_NOISE_PX = 0.1
 _MIN_SIDE = 16
+# Curves per block of the pairwise collinearity tests (_merge_collinear): memory ~ 40 B x block x
+# curves.
+_MERGE_BLOCK = 512
 
 
 def _grayscale(image: np.ndarray) -> np.ndarray:
@@ -207,27 +210,42 @@ class _CurveSet:
         self.curves = curves
         self.radius = radius
         self.points = np.concatenate(curves)
-        self.ids = np.repeat(np.arange(len(curves)), [len(c) for c in curves])
-        self.counts = np.bincount(self.ids).astype(np.float64)
+        sizes = np.array([len(c) for c in curves])
+        if len(sizes) == 0 or sizes.min() < 1:
+            raise ValueError("every curve needs a point")
+        self.ids = np.repeat(np.arange(len(curves)), sizes)
+        self.counts = sizes.astype(np.float64)
+        # Each curve's points are contiguous: per-curve sums are sums over these segments
+        # (np.add.reduceat, several times faster than np.bincount with weights).
+        self.starts = np.r_[0, np.cumsum(sizes[:-1])].astype(np.intp)
         self.set_centre(centre)
+
+    def per_curve_sum(self, values: np.ndarray) -> np.ndarray:
+        """``(n,)`` sums of ``values (N,)`` over each curve's points."""
+        return np.add.reduceat(values, self.starts)
 
     def set_centre(self, centre) -> None:
         self.centre = np.asarray(centre, np.float64)
-        self.q = (self.points - self.centre) / self.radius
-        self.q2 = np.sum(self.q**2, axis=1)
+        # The points' coordinates as two contiguous arrays: the cost is evaluated hundreds of
+        # times per fit, and numpy's elementwise work on (N, 2) columns and its sums over an axis
+        # of length 2 are several times slower.
+        self.qx = (self.points[:, 0] - self.centre[0]) / self.radius
+        self.qy = (self.points[:, 1] - self.centre[1]) / self.radius
+        self.q2 = self.qx**2 + self.qy**2
 
-    def _line_fits(self, u: np.ndarray, weights: np.ndarray):
-        """Per-curve weighted total-least-squares lines through the points ``u (N, 2)``.
+    def _line_fits(self, ux: np.ndarray, uy: np.ndarray, weights: np.ndarray | None = None):
+        """Per-curve weighted total-least-squares lines through the points ``(ux, uy)`` (each
+        ``(N,)``; ``weights`` ``None``: all ones).
 
         Returns ``(normal (n, 2), residual (n,))``: the unit normal of each curve's line and
         ``sum_i w_i d_i^2``, the smallest eigenvalue of its weighted scatter matrix."""
 
         def total(values):
-            return np.bincount(self.ids, weights * values, minlength=len(self.counts))
+            return self.per_curve_sum(values if weights is None else weights * values)
 
-        weight_sum = np.maximum(total(np.ones(len(u))), 1e-300)
-        mx, my = total(u[:, 0]) / weight_sum, total(u[:, 1]) / weight_sum
-        dx, dy = u[:, 0] - mx[self.ids], u[:, 1] - my[self.ids]
+        weight_sum = self.counts if weights is None else np.maximum(total(1.0), 1e-300)
+        mx, my = total(ux) / weight_sum, total(uy) / weight_sum
+        dx, dy = ux - mx[self.ids], uy - my[self.ids]
         sxx, syy, sxy = total(dx * dx), total(dy * dy), total(dx * dy)
         half_trace = 0.5 * (sxx + syy)
         root = np.sqrt(np.maximum(0.25 * (sxx - syy) ** 2 + sxy**2, 0.0))
@@ -241,19 +259,23 @@ class _CurveSet:
         normal /= np.maximum(np.linalg.norm(normal, axis=1, keepdims=True), 1e-300)
         return normal, small
 
+    def _undistorted(self, k: float):
+        denominator = 1.0 + k * self.q2
+        return self.qx / denominator, self.qy / denominator, denominator
+
     def undistorted_lines(self, k: float):
         """Each curve's line once undistorted with ``k`` (half-diagonal units about the centre):
         ``(normal, direction, centroid, length)``, of shapes ``(n, 2), (n, 2), (n, 2), (n,)``."""
-        u = self.q / (1.0 + k * self.q2)[:, None]
-        normal, _ = self._line_fits(u, np.ones(len(u)))
+        ux, uy, _ = self._undistorted(k)
+        normal, _ = self._line_fits(ux, uy)
         direction = np.stack([-normal[:, 1], normal[:, 0]], axis=1)
-        centroid = np.stack(
-            [np.bincount(self.ids, u[:, i], minlength=len(self.counts)) / self.counts
-             for i in (0, 1)], axis=1,
-        )  # fmt: skip
-        along = np.sum((u - centroid[self.ids]) * direction[self.ids], axis=1)
-        starts = np.r_[0, np.cumsum(self.counts[:-1])].astype(int)
-        length = np.maximum.reduceat(along, starts) - np.minimum.reduceat(along, starts)
+        centroid = (
+            np.stack([self.per_curve_sum(ux), self.per_curve_sum(uy)], 1) / self.counts[:, None]
+        )
+        along = (ux - centroid[self.ids, 0]) * direction[self.ids, 0] + (
+            uy - centroid[self.ids, 1]
+        ) * direction[self.ids, 1]
+        length = np.maximum.reduceat(along, self.starts) - np.minimum.reduceat(along, self.starts)
         return normal, direction, centroid, length
 
     def k_lower_bound(self) -> float:
@@ -270,15 +292,14 @@ class _CurveSet:
         correction. Each point's distance is therefore divided by the gradient of the signed
         distance with respect to the distorted point, ``|J^T n|`` (a Sampson correction), and
         the lines are refitted with those weights."""
-        denominator = 1.0 + k * self.q2
-        u = self.q / denominator[:, None]
-        normal, _ = self._line_fits(u, np.ones(len(u)))
-        n = normal[self.ids]
-        # J = I / D - 2 k q q^T / D^2 is the undistortion's Jacobian at q.
-        q_dot_n = np.sum(self.q * n, axis=1)
-        gradient = n / denominator[:, None] - (2.0 * k * q_dot_n / denominator**2)[:, None] * self.q
-        weights = 1.0 / np.maximum(np.sum(gradient**2, axis=1), 1e-12)
-        _, residual = self._line_fits(u, weights)
+        ux, uy, denominator = self._undistorted(k)
+        normal, _ = self._line_fits(ux, uy)
+        nx, ny = normal[self.ids, 0], normal[self.ids, 1]
+        # J = I / D - 2 k q q^T / D^2 is the undistortion's Jacobian at q; J^T n, per point:
+        along_q = 2.0 * k * (self.qx * nx + self.qy * ny) / denominator**2
+        gx, gy = nx / denominator - along_q * self.qx, ny / denominator - along_q * self.qy
+        weights = 1.0 / np.maximum(gx**2 + gy**2, 1e-12)
+        _, residual = self._line_fits(ux, uy, weights)
         return residual / self.counts * self.radius**2
 
     def cost(self, k: float, weights: np.ndarray, scale_px: float) -> float:
@@ -313,14 +334,25 @@ def _merge_collinear(
     magnification = 1.0 / (1.0 + k * np.sum(centroid**2, axis=1))
     tolerance = offset_px / curves.radius * np.maximum(magnification, 1.0)
 
-    parallel = np.abs(direction @ direction.T) >= math.cos(math.radians(angle))
-    between = centroid[None, :, :] - centroid[:, None, :]
-    offset = np.abs(np.einsum("ik,ijk->ij", normal, between))
-    distance_along = np.abs(np.einsum("ik,ijk->ij", direction, between))
-    gap = distance_along - half_length[:, None] - half_length[None, :]
-    close = (offset <= tolerance[:, None]) & (offset.T <= tolerance[None, :]) & (gap <= max_gap)
-    join = parallel & close
-    np.fill_diagonal(join, False)
+    cos_angle = math.cos(math.radians(angle))
+    pairs = []
+    # Rows of the pairwise tests a block at a time: a video's thousands of curves would need
+    # gigabytes as whole n x n arrays.
+    for first in range(0, n, _MERGE_BLOCK):
+        rows = slice(first, min(first + _MERGE_BLOCK, n))
+        bx = centroid[None, :, 0] - centroid[rows, 0, None]  # (rows, n): centroid j - centroid i
+        by = centroid[None, :, 1] - centroid[rows, 1, None]
+        parallel = np.abs(direction[rows] @ direction.T) >= cos_angle
+        offset = np.abs(normal[rows, 0, None] * bx + normal[rows, 1, None] * by)
+        offset_back = np.abs(normal[None, :, 0] * bx + normal[None, :, 1] * by)
+        along = np.abs(direction[rows, 0, None] * bx + direction[rows, 1, None] * by)
+        gap = along - half_length[rows, None] - half_length[None, :]
+        close = (offset <= tolerance[rows, None]) & (offset_back <= tolerance[None, :])
+        join = parallel & close & (gap <= max_gap)
+        i, j = np.nonzero(join)
+        i += first
+        later = j > i  # each pair once, tested from its first curve (as np.triu would)
+        pairs.append((i[later], j[later]))
 
     group = np.arange(n)
 
@@ -330,8 +362,9 @@ def _merge_collinear(
             i = group[i]
         return i
 
-    for i, j in zip(*np.nonzero(np.triu(join)), strict=True):
-        group[root(i)] = root(j)
+    for block_i, block_j in pairs:
+        for i, j in zip(block_i, block_j, strict=True):
+            group[root(i)] = root(j)
     roots = np.array([root(i) for i in range(n)])
     merged = [
         np.concatenate([curves.curves[i] for i in np.flatnonzero(roots == r)])
