@@ -646,9 +646,10 @@ def plumb_line_aggregate(aggregate: dict, frames) -> dict:
 
 # The default pools a sequence's plumb lines only from this many straight curves on. On 8
 # rendered drives the fit to 4 frames (100-169 curves) put the principal point 18 px off in the
-# median against the network median's 12, the fit to 8 frames (231-323) 5 px against 13; the two
-# drives of those with fewer than 300 curves were the two where it stayed behind
-# (experiments/slam/README.md, "How many frames the plumb lines need").
+# median against the network median's 12, the fit to 8 frames (231-323) 5 px against 13; of the
+# three drives where it stayed behind at 8 frames, the two with fewer than 300 curves were behind
+# by 2.8 and 12.4 px, the third by 0.2 px (experiments/slam/README.md, "How many frames the plumb
+# lines need").
 MIN_POOLED_CURVES = 300
 
 
