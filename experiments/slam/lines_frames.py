@@ -37,8 +37,7 @@ def evenly_spaced(n: int, k: int) -> np.ndarray:
 
 
 def _errors(camera: Camera, truth: Camera, hw) -> dict:
-    fields = {name: float(getattr(camera, name)) for name in ("f", "cx", "cy", "lam")}
-    errors = video_calibration.calibration_errors(fields, truth, hw)
+    errors = video_calibration.calibration_errors(methods._fields(camera), truth, hw)
     return {name: abs(errors[name]) for name in ERRORS}
 
 

@@ -243,7 +243,9 @@ class _CurveSet:
         def total(values):
             return self.per_curve_sum(values if weights is None else weights * values)
 
-        weight_sum = self.counts if weights is None else np.maximum(total(1.0), 1e-300)
+        weight_sum = (
+            self.counts if weights is None else np.maximum(self.per_curve_sum(weights), 1e-300)
+        )
         mx, my = total(ux) / weight_sum, total(uy) / weight_sum
         dx, dy = ux - mx[self.ids], uy - my[self.ids]
         sxx, syy, sxy = total(dx * dx), total(dy * dy), total(dx * dy)
