@@ -478,3 +478,24 @@ def test_middlebury_folder_is_the_photographs_through_their_labelled_cameras(tmp
     assert min(map_x.min(), map_y.min(), 740 - map_x.max(), 499 - map_y.max()) < 0.5
     with pytest.raises(ValueError, match="lam values must be in"):
         middlebury.write_folder(tmp_path / "bad", lams=(0.5,))
+
+
+def test_compute_and_publish_writes_results_or_one_error_line(tmp_path, capsys):
+    from experiments.calibration.report import compute_and_publish
+
+    def table(results):
+        return f"| n |\n| {results['n']} |\n"
+
+    out = tmp_path / "ok"
+    assert compute_and_publish(out, "python -m x", ["--quick"], lambda: {"n": 3}, table) == 0
+    written = json.loads((out / "results.json").read_text())
+    assert written == {"command": "python -m x --quick", "n": 3}
+    assert (out / "table.md").read_text() == "| n |\n| 3 |\n"
+
+    def failing():
+        raise ValueError("frames.avi: no frames")
+
+    failed = tmp_path / "failed"
+    assert compute_and_publish(failed, "python -m x", [], failing, table) == 1
+    assert capsys.readouterr().err == "error: frames.avi: no frames\n"
+    assert not failed.exists()

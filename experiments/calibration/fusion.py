@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.calibration.report import experiment_parser, publish
+from experiments.calibration.report import compute_and_publish, experiment_parser
 
 DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "fusion"
 
@@ -153,20 +153,21 @@ def main(argv=None) -> int:
     from experiments.calibration import data
     from jaxcal.train import streets_cache_dir
 
-    hw = ((160, 480), (188, 621)) if args.quick else ((320, 960), (375, 1242))
-    test_set = data.synthetic_test_set(
-        n_scenes=4 if args.quick else args.scenes,
-        views_per_scene=1,
-        variants=4 if args.quick else args.variants,
-        out_hw=hw[0],
-        source_hw=hw[1],
-        split="val",
-        cache_dir=str(streets_cache_dir()),
-    )
-    predictor = jaxcal.load_predictor(*args.checkpoint[:1])
-    results = run(predictor, test_set, bins=3 if args.quick else args.bins)
-    publish(args.out, "python -m experiments.calibration.fusion", argv, results, markdown)
-    return 0
+    def compute() -> dict:
+        hw = ((160, 480), (188, 621)) if args.quick else ((320, 960), (375, 1242))
+        test_set = data.synthetic_test_set(
+            n_scenes=4 if args.quick else args.scenes,
+            views_per_scene=1,
+            variants=4 if args.quick else args.variants,
+            out_hw=hw[0],
+            source_hw=hw[1],
+            split="val",
+            cache_dir=str(streets_cache_dir()),
+        )
+        predictor = jaxcal.load_predictor(*args.checkpoint[:1])
+        return run(predictor, test_set, bins=3 if args.quick else args.bins)
+
+    return compute_and_publish(args.out, parser.prog, argv, compute, markdown)
 
 
 if __name__ == "__main__":

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 import math
+import sys
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -40,6 +42,20 @@ def publish(out: Path, prog: str, argv: list[str], results: dict, markdown_table
     write_outputs(out, results, table)
     print(table, end="")
     return results
+
+
+def compute_and_publish(
+    out: Path, prog: str, argv: list[str], compute: Callable[[], dict], markdown_table
+) -> int:
+    """An experiment's exit status: ``compute()``'s results published as :func:`publish` does
+    (0), or its ``ValueError`` (bad input, a failed run) as one line on stderr (1)."""
+    try:
+        results = compute()
+    except ValueError as error:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
+    publish(out, prog, argv, results, markdown_table)
+    return 0
 
 
 def experiment_parser(prog: str, description: str, *, out: Path, quick: str, kitti: str):

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.calibration.report import experiment_parser, publish
+from experiments.calibration.report import compute_and_publish, experiment_parser
 from experiments.slam import methods, sequence
 from experiments.slam import run as slam
 
@@ -144,7 +144,8 @@ def main(argv=None) -> int:
     )
     parser.add_argument("--views", type=int, default=None, help="other-scene views (100)")
     args = parser.parse_args(argv)
-    try:
+
+    def compute() -> dict:
         if args.kitti:
             raise ValueError("--kitti: the probe renders other scenes with the drive's rig")
         config = slam.SlamConfig(checkpoints=tuple(args.checkpoint))
@@ -153,12 +154,9 @@ def main(argv=None) -> int:
         from jaxcal.train import streets_cache_dir
 
         results = probe(config, views, cache_dir=streets_cache_dir())  # renders views once
-    except ValueError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 1
-    results["config"] = dataclasses.asdict(config)
-    publish(args.out, parser.prog, argv, results, markdown_table)
-    return 0
+        return results | {"config": dataclasses.asdict(config)}
+
+    return compute_and_publish(args.out, parser.prog, argv, compute, markdown_table)
 
 
 if __name__ == "__main__":

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.calibration.report import publish
+from experiments.calibration.report import compute_and_publish
 from experiments.slam import methods, video_calibration
 from jaxcal.camera import Camera
 
@@ -156,13 +156,9 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     config = video_calibration.parsed_config(parser, args)
     counts = (1, 30) if args.quick else tuple(args.counts)
-    try:
-        results = evaluate(config, counts)
-    except ValueError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 1
-    publish(args.out, parser.prog, argv, results, markdown_table)
-    return 0
+    return compute_and_publish(
+        args.out, parser.prog, argv, lambda: evaluate(config, counts), markdown_table
+    )
 
 
 if __name__ == "__main__":

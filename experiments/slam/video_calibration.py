@@ -35,7 +35,7 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.calibration.report import experiment_parser, publish
+from experiments.calibration.report import compute_and_publish, experiment_parser
 from experiments.slam import methods, sequence
 from experiments.slam import run as slam
 from jaxcal.camera import Camera
@@ -287,13 +287,9 @@ def main(argv=None) -> int:
     )
     args = parser.parse_args(argv)
     config = parsed_config(parser, args)
-    try:
-        results = evaluate_videos(config)
-    except ValueError as error:
-        print(f"error: {error}", file=sys.stderr)
-        return 1
-    publish(args.out, parser.prog, argv, results, markdown_table)
-    return 0
+    return compute_and_publish(
+        args.out, parser.prog, argv, lambda: evaluate_videos(config), markdown_table
+    )
 
 
 if __name__ == "__main__":
