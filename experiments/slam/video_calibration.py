@@ -257,8 +257,9 @@ def drives_parser(prog: str, description: str, *, out: Path, quick: str, drives:
     return parser
 
 
-def parsed_config(parser, args) -> VideoConfig:
-    """``args`` of :func:`drives_parser` (``--quick``: one more drive, 30 frames)."""
+def parsed_config(parser, args, *, photos: str | None = None) -> VideoConfig:
+    """``args`` of :func:`drives_parser` (``--quick``: one more drive, 30 frames), and a
+    calibrated folder's cameras as further drives (``photos``)."""
     if len(args.checkpoint) > 1:
         parser.error("--checkpoint: one DeepSup network")
     return VideoConfig(
@@ -267,7 +268,7 @@ def parsed_config(parser, args) -> VideoConfig:
         seed=args.seed,
         checkpoint=args.checkpoint[0] if args.checkpoint else None,
         kitti=args.kitti,
-        photos=getattr(args, "photos", None),
+        photos=photos,
     )
 
 
@@ -286,7 +287,7 @@ def main(argv=None) -> int:
         "--photos", metavar="DIR", help="a calibrated folder: each camera's views as its frames"
     )
     args = parser.parse_args(argv)
-    config = parsed_config(parser, args)
+    config = parsed_config(parser, args, photos=args.photos)
     return compute_and_publish(
         args.out, parser.prog, argv, lambda: evaluate_videos(config), markdown_table
     )
