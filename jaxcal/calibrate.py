@@ -717,6 +717,30 @@ def _print_summary(console, records: list[dict], aggregate: dict | None) -> None
             console.print(f"  lam and c per frame: no plumb-line fit ({aggregate['lines_failed']})")
 
 
+def focal_edge_note(records: list[dict], aggregate: dict | None, focal_range) -> str | None:
+    """One line where the network's ``f`` (the sequence's, else each image's) lies at an end of
+    the focal lengths it was trained on (:func:`jaxcal.inference.focal_edge`), ``None`` else."""
+    from jaxcal.inference import focal_edge
+
+    chosen = [aggregate] if aggregate is not None else records
+    edges = [focal_edge(r["f"], focal_range) for r in chosen if r.get("f") is not None]
+    counts = {edge: edges.count(edge) for edge in ("wide", "narrow") if edge in edges}
+    if not counts:
+        return None
+    edge = max(counts, key=counts.get)
+    low, high = focal_range
+    if aggregate is not None:
+        subject = f"the sequence's f {aggregate['f']:.3f} is"
+    else:
+        subject = f"{counts[edge]} of {len(records)} image(s) read f"
+    beyond, bound = ("wider", "upper") if edge == "wide" else ("narrower", "lower")
+    return (
+        f"note: {subject} at the {edge} end of the cameras this network was trained on "
+        f"(f {low:.2f} to {high:.2f}); a {beyond} lens reads about as {edge}, so take f as an "
+        f"{bound} bound"
+    )
+
+
 def _export(args, sources, records, aggregate, console) -> None:
     from jaxcal.export import export_calibration, export_format
 
@@ -804,6 +828,13 @@ def run(args) -> int:
                 args, sources, records, aggregate, checkpoint, lambda: bar.advance(task)
             )
         text_console.print(f"wrote {written} undistorted images to {args.undistort}")
+    note = (
+        None
+        if predictor is None
+        else focal_edge_note(records, aggregate, predictor.trained_focal_range)
+    )
+    if note:
+        status_console.print(note)
     if errors.skipped:
         status_console.print(
             f"skipped {len(errors.skipped)} unreadable input(s){_skipped_note(errors)}"

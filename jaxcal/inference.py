@@ -36,6 +36,10 @@ SEQUENCE_FRAMES = 100
 HUBER_C = 1.345
 # MAD -> standard deviation at the normal distribution.
 MAD_TO_STD = 1.4826
+# An estimate this close (relative) to the end of the focal lengths a network was trained on
+# counts as at that end: a network reads cameras there towards the middle of its range, and a lens
+# beyond the range as the range's end (experiments/calibration/README.md, "Wider sources").
+FOCAL_EDGE_MARGIN = 0.05
 
 
 # ---- the resize ----------------------------------------------------------------------------
@@ -157,6 +161,7 @@ class Predictor:
       checkpoint: where it was loaded from (a string).
       net_hw: the network input size ``(h, w)``.
       input_blur: the Gaussian sigma every input is blurred to (``TrainConfig.input_blur``).
+      trained_focal_range: ``(low, high)``, the ``f`` its training cameras were drawn from.
       traces: how many times the prediction has been traced (one per new input shape).
     """
 
@@ -167,6 +172,7 @@ class Predictor:
         self.net_hw = tuple(int(v) for v in config["image_hw"])
         # Checkpoints from before the option blurred nothing.
         self.input_blur = float(config.get("input_blur", 0.0))
+        self.trained_focal_range = trained_focal_range(config)
         self._graphdef, self._state = nnx.split(model)
         self.traces = 0
         self._predict = compilation.jit(self._traced_predict)
@@ -210,6 +216,25 @@ class Predictor:
         """``images (B, H, W, 3)`` or ``(H, W, 3)``, uint8 or float in [0, 1] -> :class:`Camera`
         with ``(B,)`` fields in the images' normalized convention (``(1,)`` for one image)."""
         return self._predict(self._state, self.check_images(images))
+
+
+def trained_focal_range(config: dict) -> tuple[float, float]:
+    """The normalized ``f`` a training ``config``'s synthetic cameras were drawn from: its
+    ``synthesis_ranges``, else (checkpoints from before they existed) its ``ranges``."""
+    ranges = dict(config.get("synthesis_ranges") or config["ranges"])
+    low, high = ranges["f"]
+    return float(low), float(high)
+
+
+def focal_edge(f: float, focal_range: tuple[float, float], margin: float = FOCAL_EDGE_MARGIN):
+    """``"wide"`` or ``"narrow"`` where ``f`` is within ``margin`` (relative) of, or beyond, that
+    end of ``focal_range``; ``None`` inside it."""
+    low, high = focal_range
+    if f <= low * (1.0 + margin):
+        return "wide"
+    if f >= high / (1.0 + margin):
+        return "narrow"
+    return None
 
 
 def load_predictor(checkpoint=None, *, mirror: bool = True) -> Predictor:

@@ -399,3 +399,38 @@ def test_alpha_zero_keeps_only_valid_pixels_and_one_keeps_every_source_pixel(alp
         assert (landed[:, 0].max() <= hw[1] - 0.5 + 1e-3) and (
             landed[:, 1].max() <= hw[0] - 0.5 + 1e-3
         )
+
+
+def test_focal_edge_note_names_the_sequence_or_counts_the_images():
+    trained = (0.5, 1.8)
+    records = [{"f": 0.51}, {"f": 0.505}, {"f": 1.0}, {"f": None}]
+    note = calibrate.focal_edge_note(records, None, trained)
+    assert note.startswith("note: 2 of 4 image(s) read f at the wide end")
+    assert "(f 0.50 to 1.80)" in note and "upper bound" in note
+    sequence = calibrate.focal_edge_note(records, {"f": 1.75}, trained)
+    assert sequence.startswith("note: the sequence's f 1.750 is at the narrow end")
+    assert "lower bound" in sequence
+    assert calibrate.focal_edge_note(records, {"f": 1.0}, trained) is None
+    assert calibrate.focal_edge_note([{"f": 1.0}], None, trained) is None
+
+
+def test_a_reading_at_the_end_of_the_trained_cameras_is_noted(tmp_path, capsys, checkpoint):
+    image = _write_png(tmp_path / "view.png", _smooth_image(HW, seed=3))
+    code, out, err = _run(capsys, image, "--checkpoint", checkpoint, "--json", "-", "--quiet")
+    assert code == 0
+    (record,) = export.validate_document(json.loads(out))["images"]
+    f = record["f"]
+    ranges = [["f", [f / 3.0, f * 3.0]], ["cx", [0.45, 0.55]], ["cy", [0.45, 0.55]]]
+    inside = write_tiny_checkpoint(
+        tmp_path / "inside.safetensors", synthesis_ranges=[*ranges, ["lam", [-1.0, 0.0]]]
+    )
+    code, _, err = _run(capsys, image, "--checkpoint", inside, "--quiet")
+    assert code == 0 and "note:" not in err
+    # The same network, told its training cameras were no wider than what it reads here.
+    ranges[0] = ["f", [f / 1.02, f * 3.0]]
+    edge = write_tiny_checkpoint(
+        tmp_path / "edge.safetensors", synthesis_ranges=[*ranges, ["lam", [-1.0, 0.0]]]
+    )
+    code, _, err = _run(capsys, image, "--checkpoint", edge, "--quiet")
+    assert code == 0
+    assert "note: 1 of 1 image(s) read f at the wide end of the cameras" in err

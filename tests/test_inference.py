@@ -44,12 +44,13 @@ def tiny_model(seed: int = 0):
     return checkpoints.merge_model(graphdef, state), config
 
 
-def write_tiny_checkpoint(path, seed: int = 0):
+def write_tiny_checkpoint(path, seed: int = 0, **config_changes):
     """An exported ``.safetensors`` model file of :func:`tiny_model`, in the checkpoint format
-    ``jaxcal.checkpoints`` reads (float32)."""
+    ``jaxcal.checkpoints`` reads (float32), its config's fields replaced by ``config_changes``."""
     from safetensors.numpy import save_file
 
     _, state, config = tiny_model_state(seed)
+    config = {**config, **config_changes}
     tensors = {_leaf_name(p): np.asarray(v) for p, v in jax.tree_util.tree_leaves_with_path(state)}
     metadata = {
         "format": checkpoints.EXPORT_FORMAT,
@@ -263,3 +264,20 @@ def test_a_network_trained_on_blurred_inputs_sees_every_input_blurred_as_in_trai
     blurred = resolution.blur_to(jnp.asarray(image)[None], 1.0, 1.2)
     np.testing.assert_allclose(_fields(blurring(image)), _fields(plain(blurred)), rtol=1e-5)
     assert abs(float(blurring(image).f[0]) - float(plain(image).f[0])) > 1e-5
+
+
+def test_trained_focal_range_is_the_synthesis_range_else_the_heads():
+    heads = {"ranges": [["f", [0.6, 1.8]], ["lam", [-1.0, 0.0]]]}
+    assert inference.trained_focal_range(heads) == (0.6, 1.8)
+    assert inference.trained_focal_range({**heads, "synthesis_ranges": None}) == (0.6, 1.8)
+    wider = {**heads, "synthesis_ranges": [["f", [0.5, 1.8]], ["lam", [-1.0, 0.0]]]}
+    assert inference.trained_focal_range(wider) == (0.5, 1.8)
+
+
+@pytest.mark.parametrize(
+    "f, edge",
+    [(0.45, "wide"), (0.52, "wide"), (0.53, None), (1.2, None), (1.71, None), (1.72, "narrow")],
+)
+def test_focal_edge_is_five_percent_of_either_end(f, edge):
+    # 0.5 * 1.05 = 0.525 and 1.8 / 1.05 = 1.714: the margin is relative at both ends.
+    assert inference.focal_edge(f, (0.5, 1.8)) == edge
