@@ -36,10 +36,12 @@ SEQUENCE_FRAMES = 100
 HUBER_C = 1.345
 # MAD -> standard deviation at the normal distribution.
 MAD_TO_STD = 1.4826
-# An estimate this close (relative) to the end of the focal lengths a network was trained on
-# counts as at that end: a network reads cameras there towards the middle of its range, and a lens
-# beyond the range as the range's end (experiments/calibration/README.md, "Wider sources").
-FOCAL_EDGE_MARGIN = 0.05
+# An estimate this close (relative) to an end of the focal lengths a network was trained on
+# counts as at that end. A network reads cameras near an end towards the middle of its range, and
+# lenses beyond it about as that end: the shipped file reads cameras of f 0.40-0.50, wider than
+# any it saw, as 0.571-0.576 in the median, 15 % above its 0.5 end (experiments/calibration/
+# README.md, "Wider sources").
+FOCAL_EDGE_MARGIN = 0.2
 
 
 # ---- the resize ----------------------------------------------------------------------------

@@ -276,8 +276,8 @@ def test_trained_focal_range_is_the_synthesis_range_else_the_heads():
 
 @pytest.mark.parametrize(
     "f, edge",
-    [(0.45, "wide"), (0.52, "wide"), (0.53, None), (1.2, None), (1.71, None), (1.72, "narrow")],
+    [(0.45, "wide"), (0.59, "wide"), (0.61, None), (1.2, None), (1.49, None), (1.51, "narrow")],
 )
-def test_focal_edge_is_five_percent_of_either_end(f, edge):
-    # 0.5 * 1.05 = 0.525 and 1.8 / 1.05 = 1.714: the margin is relative at both ends.
+def test_focal_edge_is_a_fifth_of_either_end(f, edge):
+    # 0.5 * 1.2 = 0.6 and 1.8 / 1.2 = 1.5: the margin is relative at both ends.
     assert inference.focal_edge(f, (0.5, 1.8)) == edge
