@@ -21,13 +21,17 @@ the aggregate's ``lines_failed``). ``--sequence-lines`` asks for the fit with ``
 network`` too, and makes its failure an error; ``--no-sequence-lines`` keeps the per-frame
 aggregate.
 
-The default method, ``fused``, is the network with each image's ``lam`` fused with that image's
-plumb lines (:func:`jaxcal.fusion.fuse_with_lines`: a weighted geometric mean, the lines weighing
-more the more straight curves the view has; about 0.1 s more an image on a CPU); ``f`` and the
-principal point stay the network's. Each image's record keeps the two readings and the weight
-under ``fusion``. On the held-out synthetic views and on both real calibrated sets it reads the
-distortion better than the network alone (experiments/calibration/README.md, "Network and plumb
-lines fused"); ``--method network`` is the network alone.
+The default method, ``fused``, is the network with each image's straight lines fused in
+(:func:`jaxcal.fusion.fuse_with_lines`): ``lam`` with the image's plumb lines (a weighted
+geometric mean, the lines weighing more the more straight curves the view has), and ``f``
+replaced by two orthogonal vanishing points' where the view shows a trusted pair (both points
+well off the centre and short of infinity, as a wall, board or facade seen at a slant shows them;
+a street view looking down its street shows none); about 0.1 s more an image on a CPU. The
+principal point stays the network's. Each image's record keeps the readings and the weight under
+``fusion``. On the held-out synthetic views and on both real calibrated sets it reads the
+distortion better than the network alone, and on the real sets ``f`` too
+(experiments/calibration/README.md, "Network and plumb lines fused" and "The focal length from
+vanishing points"); ``--method network`` is the network alone.
 
 ``--method lines`` uses the hand-crafted plumb-line estimator instead of the network: it gives
 the distortion and, with ``lines+ovp``, the focal length from orthogonal vanishing points; plain
@@ -183,13 +187,18 @@ def iter_frames(sources: list[Source], *, every: int, max_frames: int | None, on
 
 
 def _fused_record(image: np.ndarray, record: dict) -> dict:
-    """A network ``record`` of ``image`` with ``lam`` fused with the image's plumb lines (``K``
-    does not depend on ``lam``: the rest of the record stands)."""
+    """A network ``record`` of ``image`` with the image's straight lines fused in
+    (:func:`jaxcal.fusion.fuse_with_lines`: ``lam`` always, ``f`` where the vanishing points
+    are trusted; ``K`` is rebuilt from the fused camera)."""
+    from jaxcal.export import calibration_record
     from jaxcal.fusion import fuse_with_lines
 
     fusion = fuse_with_lines(image, *(record[name] for name in ("f", "cx", "cy", "lam")))
-    kept = ("network_lam", "lines_lam", "n_curves", "weight")
-    return {**record, "lam": fusion["lam"], "fusion": {key: fusion[key] for key in kept}}
+    fused = calibration_record(
+        image.shape[:2], f=fusion["f"], cx=record["cx"], cy=record["cy"], lam=fusion["lam"]
+    )
+    kept = ("network_f", "vanishing_f", "network_lam", "lines_lam", "n_curves", "weight")
+    return {**record, **fused, "fusion": {key: fusion[key] for key in kept}}
 
 
 def _network_records(
@@ -447,8 +456,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--method",
         choices=METHODS,
         default="fused",
-        help="fused (default): the network, each image's lam fused with its plumb lines; "
-        "network: the network alone; lines, lines+ovp: the hand-crafted baseline",
+        help="fused (default): the network, each image's lam fused with its plumb lines and f "
+        "taken from trusted orthogonal vanishing points where it has them; network: the "
+        "network alone; lines, lines+ovp: the hand-crafted baseline",
     )
     parser.add_argument(
         "--no-mirror",
@@ -482,8 +492,8 @@ def build_parser() -> argparse.ArgumentParser:
         action=argparse.BooleanOptionalAction,
         default=None,
         help="the sequence's distortion and principal point from plumb lines pooled over the "
-        "aggregated frames (the focal length stays the network's); on by default with --method "
-        "fused, where frames with too few straight curves keep the per-frame aggregate",
+        "aggregated frames (the focal length stays the frames' aggregate); on by default with "
+        "--method fused, where frames with too few straight curves keep the per-frame aggregate",
     )
     parser.add_argument("--every", type=int, default=1, metavar="N", help="keep every N-th frame")
     parser.add_argument("--max-frames", type=int, metavar="N", help="at most N frames per video")

@@ -18,7 +18,8 @@ The jaxcal JSON document::
 
 ``mirror_averaged`` (network estimates only), ``aggregate`` and ``skipped`` are optional, and so
 are an image's ``fusion`` (``--method fused``: the network's and the plumb lines' ``lam``, the
-number of straight curves and the lines' weight) and the aggregate's ``distortion``
+number of straight curves and the lines' weight, the network's ``f`` and the trusted vanishing
+points' or ``null``) and the aggregate's ``distortion``
 (a sequence with ``--method fused`` or ``--sequence-lines``: the plumb-line fit its ``lam``,
 ``cx`` and ``cy`` come from, and the network's values they replace) or, where that fit could not
 read the frames, ``lines_failed`` (why); ``f``, ``lam`` and ``K`` may be ``null`` where the
@@ -69,11 +70,13 @@ _IMAGE = {
         "width": _SIZE,
         "height": _SIZE,
         **_INTRINSICS,
-        # --method fused: the two readings lam was fused from, and the lines' weight.
+        # --method fused: the readings f and lam were fused from, and the lines' weight.
         "fusion": {
             "type": "object",
             "required": ["network_lam", "lines_lam", "n_curves", "weight"],
             "properties": {
+                "network_f": _NUMBER,
+                "vanishing_f": _NUMBER_OR_NULL,
                 "network_lam": _NUMBER,
                 "lines_lam": _NUMBER_OR_NULL,
                 "n_curves": {"type": "integer", "minimum": 0},

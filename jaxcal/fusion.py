@@ -16,8 +16,18 @@ alike the fused value is their geometric mean, and errors that are not shared sh
 
 Both must see barrel distortion (``lam < 0``) for the fusion to be taken: the network is trained
 on ``lam`` in ``[-1, 0]``, and a pincushion or straight reading of the lines on such a view is
-their failure mode (a few bent curves that the fit straightens the wrong way), not a lens. The
-focal length and the principal point stay the network's.
+their failure mode (a few bent curves that the fit straightens the wrong way), not a lens.
+
+The focal length is the network's unless the view's straight lines fix it better: two orthogonal
+vanishing points ``v1, v2`` about the principal point give ``f_px^2 = -v1 . v2``
+(:func:`trusted_vanishing_focal` says when to believe them). A street view looks along one of its
+scene's axes, so one point lies near the centre and the others near infinity, where the
+construction is ill-conditioned and the network (trained on streets) reads ``f`` to a few per
+cent; a view that faces a wall, a board or a facade at a slant shows two points well off the
+centre and short of infinity, and there the network, which has not learnt such scenes, reads
+``f`` worst. Where such a pair is found, its ``f`` replaces the network's and the network's
+``lam`` is carried to it (the network reads the distortion in image units, ``lam / f^2``). The
+principal point stays the network's.
 """
 
 from __future__ import annotations
@@ -38,6 +48,34 @@ LINES_LOG_SPREAD = (
     (30.4, 0.283),
     (39.0, 0.283),
 )
+
+
+# Where orthogonal vanishing points are believed (trusted_vanishing_focal): each point's direction
+# between these angles from the optical axis. An angular error d of a point at angle t moves its
+# distance from the centre by d / (sin t cos t) relatively: 2.1 d at 55 degrees, 11.5 d at 85, 29
+# d at 88; the lower bound keeps out the point a street view looks along (near the centre) and
+# pairs with it. Set on the chessboard photographs and the synthetic validation streets, where
+# no pair within them was found on 1500 street views (experiments/calibration/README.md,
+# "The focal length from vanishing points").
+VANISHING_ANGLES_DEG = (55.0, 85.0)
+# ... and the weaker point's lines at least this long, in image half-diagonals.
+VANISHING_MIN_SUPPORT = 2.0
+
+
+def trusted_vanishing_focal(
+    pairs, *, angles_deg=VANISHING_ANGLES_DEG, min_support: float = VANISHING_MIN_SUPPORT
+) -> dict | None:
+    """The best-supported pair of :func:`jaxcal.baselines.lines.estimate_lambda`'s
+    ``vanishing_pairs`` whose two points both lie within ``angles_deg`` of the optical axis and
+    have lines of ``min_support`` half-diagonals behind them; ``None`` if none does."""
+    low, high = angles_deg
+    trusted = [
+        pair
+        for pair in pairs
+        if low <= min(pair["angles_deg"]) and max(pair["angles_deg"]) <= high
+        and pair["support"] >= min_support
+    ]  # fmt: skip
+    return max(trusted, key=lambda pair: pair["support"]) if trusted else None
 
 
 def lines_log_spread(n_curves: int, table=LINES_LOG_SPREAD) -> float:
@@ -88,25 +126,37 @@ def fuse_with_lines(
     network_spread: float = NETWORK_LOG_SPREAD,
     table=LINES_LOG_SPREAD,
 ) -> dict:
-    """The network's camera ``(f, cx, cy, lam)`` of ``image`` with ``lam`` fused with the view's
-    plumb lines (centred on ``(cx, cy)``, in units of ``f``).
+    """The network's camera ``(f, cx, cy, lam)`` of ``image`` with the view's straight lines:
+    ``f`` from a trusted pair of orthogonal vanishing points where there is one
+    (:func:`trusted_vanishing_focal`, about ``(cx, cy)``), and ``lam`` fused with the plumb
+    lines (centred on ``(cx, cy)``, in units of that ``f``).
 
-    Returns a JSON-able dict: ``lam`` (fused), ``network_lam``, ``lines_lam`` (``None`` where
-    the view has too few curves), ``n_curves``, ``weight`` (the lines'; 0 where not fused)."""
-    from jaxcal.baselines.lines import estimate_lambda
+    Returns a JSON-able dict: ``f`` and ``lam`` (fused), ``network_f``, ``network_lam``,
+    ``vanishing_f`` (``None`` where no pair is trusted), ``lines_lam`` (``None`` where the view
+    has too few curves), ``n_curves``, ``weight`` (the lines' in ``lam``; 0 where not fused)."""
+    from jaxcal.baselines.lines import estimate_lambda, lam_from_k_diag
 
     height, width = image.shape[:2]
     try:
-        lines = estimate_lambda(image, centre=(cx * width, cy * height), f=f)
+        lines = estimate_lambda(image, centre=(cx * width, cy * height), f=f, vanishing_points=True)
     except ValueError:  # too few curves: nothing to fuse
-        lines = {"lam": None, "n_curves": 0}
+        lines = {"lam": None, "n_curves": 0, "vanishing_pairs": []}
+    pair = trusted_vanishing_focal(lines["vanishing_pairs"])
+    fused_f, network_lam, lines_lam = float(f), float(lam), lines["lam"]
+    if pair is not None:
+        fused_f = pair["f"]
+        network_lam *= (fused_f / f) ** 2  # the same distortion in image units
+        lines_lam = lam_from_k_diag(lines["k_diag"], fused_f, (height, width))
     fused, weight = fuse_lam(
-        float(lam), lines["lam"], lines["n_curves"], network_spread=network_spread, table=table
+        network_lam, lines_lam, lines["n_curves"], network_spread=network_spread, table=table
     )
     return {
+        "f": fused_f,
         "lam": fused,
+        "network_f": float(f),
         "network_lam": float(lam),
-        "lines_lam": lines["lam"],
+        "vanishing_f": None if pair is None else pair["f"],
+        "lines_lam": lines_lam,
         "n_curves": int(lines["n_curves"]),
         "weight": weight,
     }

@@ -7,7 +7,7 @@ import jax
 import numpy as np
 import pytest
 from test_inference import write_tiny_checkpoint
-from test_lines import _supersampled_line_image, line_image
+from test_lines import _supersampled_line_image, line_image, manhattan_image
 
 from jaxcal import calibrate, export
 from jaxcal.baselines.lines import lam_from_k_diag
@@ -262,6 +262,24 @@ def test_fused_method_fuses_each_image_lam_with_its_plumb_lines(tmp_path, capsys
     # No curves on a flat image: the network's lam, unweighted.
     assert fused_flat["fusion"]["lines_lam"] is None and fused_flat["fusion"]["weight"] == 0
     assert fused_flat["lam"] == pytest.approx(network[1]["lam"], rel=1e-6)
+    for fused, alone in zip(document["images"], network, strict=True):
+        assert fused["fusion"]["vanishing_f"] is None
+        assert fused["fusion"]["network_f"] == pytest.approx(alone["f"], rel=1e-6)
+
+
+def test_fused_method_takes_f_from_trusted_vanishing_points(tmp_path, capsys, checkpoint):
+    hw, f = (480, 640), 0.8  # two scene axes seen 62 and 76 degrees off the optical axis
+    gray = manhattan_image(hw, f, -0.3)
+    image = _write_png(tmp_path / "box.png", np.repeat(gray[..., None], 3, 2))
+    code, out, err = _run(capsys, image, "--checkpoint", checkpoint, "--json", "-", "--quiet")
+    assert code == 0, err
+    (record,) = export.validate_document(json.loads(out))["images"]
+    assert record["fusion"]["vanishing_f"] == pytest.approx(f, rel=0.05)
+    assert record["f"] == pytest.approx(record["fusion"]["vanishing_f"])
+    assert record["fusion"]["network_f"] != pytest.approx(record["f"], rel=0.05)
+    K = np.asarray(record["K"])
+    assert K[0, 0] == pytest.approx(record["f"] * hw[1]) and K[1, 1] == K[0, 0]
+    assert K[0, 2] == pytest.approx(record["cx"] * hw[1])
 
 
 def test_sequence_without_straight_curves_keeps_the_per_frame_aggregate(

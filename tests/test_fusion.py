@@ -5,7 +5,7 @@ import math
 
 import numpy as np
 import pytest
-from test_lines import line_image
+from test_lines import line_image, manhattan_image
 
 import jaxcal
 from experiments.calibration import fusion as fusion_experiment
@@ -72,12 +72,57 @@ def test_a_view_without_curves_keeps_the_network():
     flat = np.full((120, 360, 3), 128, np.uint8)
     result = fusion.fuse_with_lines(flat, 0.8, 0.5, 0.5, -0.3)
     assert result == {
+        "f": 0.8,
         "lam": -0.3,
+        "network_f": 0.8,
         "network_lam": -0.3,
+        "vanishing_f": None,
         "lines_lam": None,
         "n_curves": 0,
         "weight": 0.0,
     }
+
+
+def _pair(angles, support, f=1.0):
+    return {"f": f, "angles_deg": list(angles), "support": support}
+
+
+def test_vanishing_pairs_are_trusted_inside_the_angles_with_support():
+    low, high = fusion.VANISHING_ANGLES_DEG
+    support = fusion.VANISHING_MIN_SUPPORT
+    inside = _pair((low + 1, high - 1), support, f=0.7)
+    assert fusion.trusted_vanishing_focal([inside]) is inside
+    for pair in (
+        _pair((low - 1, high - 1), 10 * support),  # one point near the centre
+        _pair((low + 1, high + 1), 10 * support),  # one near infinity
+        _pair((low + 1, high - 1), 0.9 * support),  # too few lines behind it
+    ):
+        assert fusion.trusted_vanishing_focal([pair]) is None
+    stronger = _pair((60, 70), 3 * support, f=0.9)
+    assert fusion.trusted_vanishing_focal([inside, stronger, _pair((10, 89), 9.0)]) is stronger
+    assert fusion.trusted_vanishing_focal([]) is None
+
+
+def test_a_slanted_view_of_a_box_world_corrects_a_wrong_focal_length():
+    # The default camera sees two scene axes 62 and 76 degrees off its optical axis.
+    hw, f, lam = (480, 640), 0.8, -0.3
+    image = np.repeat(manhattan_image(hw, f, lam)[..., None], 3, 2)
+    centre = (0.5 - 0.5 / hw[1], 0.5 - 0.5 / hw[0])
+    network_f, network_lam = 1.5, -0.3 * (1.5 / 0.8) ** 2  # f 88 % long, lam / f^2 exact
+    result = fusion.fuse_with_lines(image, network_f, *centre, network_lam)
+    assert result["vanishing_f"] == pytest.approx(f, rel=0.05)
+    assert result["f"] == result["vanishing_f"] and result["network_f"] == network_f
+    assert result["network_lam"] == network_lam
+    assert result["lam"] == pytest.approx(lam, rel=0.1)  # carried to the new f, then fused
+
+
+def test_a_view_along_a_scene_axis_keeps_the_network_focal_length():
+    # Looking along one axis: its point at the centre, the others at infinity.
+    hw, f, lam = (480, 640), 0.8, -0.3
+    image = np.repeat(manhattan_image(hw, f, lam, angles=(0.03, -0.02, 0.0))[..., None], 3, 2)
+    result = fusion.fuse_with_lines(image, 0.9, 0.5, 0.5, -0.35)
+    assert result["vanishing_f"] is None
+    assert result["f"] == 0.9 and result["network_f"] == 0.9
 
 
 def test_log_errors_count_a_wrong_sign_as_infinite():

@@ -68,13 +68,13 @@ def _rotation(yaw, pitch, roll):
     return r_roll @ r_pitch @ r_yaw
 
 
-def manhattan_image(hw, f, lam, *, seed=0, n=150):
-    """Segments along three orthogonal scene axes seen by a rotated camera: three finite
-    vanishing points."""
+def manhattan_image(hw, f, lam, *, seed=0, n=150, angles=(0.5, -0.25, 0.05)):
+    """Segments along three orthogonal scene axes seen by a camera turned by ``angles`` (yaw,
+    pitch, roll in radians; by default three finite vanishing points)."""
 
     def draw(canvas, centre, f_px):
         rng = np.random.default_rng(seed)
-        rotation = _rotation(0.5, -0.25, 0.05)
+        rotation = _rotation(*angles)
         for i in range(n):
             start = rng.uniform([-8, -4, 3], [8, 4, 20])
             step = np.zeros(3)
@@ -186,6 +186,22 @@ def test_orthogonal_vanishing_points_give_the_focal_length():
     assert result["method"] == "lines+ovp"
     assert _relative_error(result["f"], f) < 0.10
     assert _relative_error(result["lam"], lam) < 0.10
+
+
+def test_vanishing_pairs_report_each_points_angle_from_the_axis():
+    hw, f, lam = (480, 640), 0.8, -0.3
+    result = lines.estimate_lambda(manhattan_image(hw, f, lam), vanishing_points=True)
+    rotation = _rotation(0.5, -0.25, 0.05)
+    # A scene axis e_i points along the camera's rotation @ e_i: its angle from the optical axis.
+    truth = sorted(math.degrees(math.acos(abs(rotation[2, i]))) for i in range(3))
+    best = max(result["vanishing_pairs"], key=lambda pair: pair["support"])
+    assert best["f"] == result["f"]
+    axis_pairs = [(truth[0], truth[1]), (truth[0], truth[2]), (truth[1], truth[2])]
+    for pair in result["vanishing_pairs"]:
+        if _relative_error(pair["f"], f) < 0.05:  # a true orthogonal pair: two of the three axes
+            found = sorted(pair["angles_deg"])
+            assert any(np.allclose(found, axes, atol=3.0) for axes in axis_pairs)
+            assert pair["support"] > 0
 
 
 def test_robust_to_curved_clutter_noise_and_jpeg():

@@ -489,7 +489,8 @@ def test_video_calibration_end_to_end(tmp_path):
         assert with_lines["calibration"]["f"] == network["calibration"]["f"]
         assert with_lines["errors"]["f"] == network["errors"]["f"]
         assert with_lines["calibration"]["cx"] != network["calibration"]["cx"]
-        # Fusing touches lam only: the medians of f and the principal point stay the network's.
+        # Street frames show no trusted vanishing points: fusing moves lam, and the medians of f
+        # and the principal point stay the network's.
         fused = drive["network_fused"]
         assert fused["available"] and "fused" in fused["note"]
         for name in ("f", "cx", "cy"):

@@ -6,9 +6,10 @@ vanishing points the focal length, and with it ``lam``; the principal point is t
 (not estimated). An image without enough curves, or without a pair of orthogonal vanishing
 points, has no ``f`` and no ``lam`` (``NaN``).
 
-'DeepSup + plumb lines' is DeepSup's camera with its ``lam`` fused with the view's plumb lines
-(:func:`jaxcal.fusion.fuse_with_lines`, ``python -m jaxcal.calibrate --method fused``): ``f`` and
-the principal point stay the network's.
+'DeepSup + plumb lines' is DeepSup's camera fused with the view's straight lines
+(:func:`jaxcal.fusion.fuse_with_lines`, ``python -m jaxcal.calibrate --method fused``): ``lam``
+with the plumb lines, ``f`` replaced by a trusted pair of orthogonal vanishing points' where the
+view has one; the principal point stays the network's.
 
 'Constant' is the floor every method must beat: the centre of each synthesis range for every
 image, which is also what an untrained network predicts (``jaxcal.models``).
@@ -24,7 +25,7 @@ from experiments.calibration.networks import MODEL_LABELS, Network, predict_para
 
 METHODS = ("deepsup", "multitask", "deepsup_fused", "handcrafted", "constant")
 LABELS = MODEL_LABELS | {
-    "deepsup_fused": "DeepSup + plumb lines (lam fused)",
+    "deepsup_fused": "DeepSup + straight lines (lam fused, f where vanishing points are trusted)",
     "handcrafted": "HandCrafted+OVP",
     "constant": "Constant (range centres)",
 }
@@ -67,14 +68,16 @@ def handcrafted_parameters(images) -> tuple[np.ndarray, dict]:
 
 
 def fused_parameters(images, predictions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """``(predictions with lam fused with each view's plumb lines, the lines' weights)``."""
+    """``(predictions fused with each view's straight lines, the lines' weights in lam)``:
+    ``lam`` with the plumb lines, ``f`` with trusted vanishing points
+    (:func:`jaxcal.fusion.fuse_with_lines`)."""
     from jaxcal.fusion import fuse_with_lines
 
     fused = np.array(predictions, np.float64)
     weights = np.zeros(len(fused))
     for i in range(len(fused)):
         result = fuse_with_lines(images[i], *fused[i])
-        fused[i, 3], weights[i] = result["lam"], result["weight"]
+        fused[i, 0], fused[i, 3], weights[i] = result["f"], result["lam"], result["weight"]
     return fused, weights
 
 

@@ -483,23 +483,39 @@ def _dominant_vanishing_points(
     return found
 
 
-def _focal_from_vanishing_points(curves: _CurveSet, k: float, kept: np.ndarray, hw) -> float | None:
-    """``f = f_px / W`` from the best-supported pair of orthogonal vanishing points.
+def _vanishing_point_pairs(curves: _CurveSet, k: float, kept: np.ndarray, hw) -> list[dict]:
+    """Every pair of dominant vanishing points that is orthogonal for some real focal length.
 
     For finite vanishing points ``v1, v2`` about the principal point (taken as the distortion
     centre), orthogonal scene directions satisfy ``v1 . v2 + f_px^2 = 0``; pairs with
-    ``v1 . v2 >= 0`` are not orthogonal for any real focal length. ``None`` if no pair works."""
+    ``v1 . v2 >= 0`` are not orthogonal for any. Each pair: ``f`` (``f_px / W``), ``angles_deg``
+    (each point's direction from the optical axis at that ``f``: 90 is at infinity), and
+    ``support`` (the length of the weaker point's lines, in image half-diagonals)."""
     points = _dominant_vanishing_points(*_undistorted_lines(curves, k, kept))
-    best_f, best_support = None, 0.0
+    pairs = []
     for i, (p, support_p) in enumerate(points):
         for q, support_q in points[i + 1 :]:
             if min(abs(p[2]), abs(q[2])) < 1e-9:
                 continue
-            dot = float(np.dot(p[:2] / p[2], q[:2] / q[2]))
-            support = min(support_p, support_q)
-            if dot < 0 and support > best_support:
-                best_f, best_support = math.sqrt(-dot) * curves.radius / hw[1], support
-    return best_f
+            a, b = p[:2] / p[2], q[:2] / q[2]
+            dot = float(np.dot(a, b))
+            if dot >= 0:
+                continue
+            f_unit = math.sqrt(-dot)  # in half-diagonals, as the points are
+            angles = [math.degrees(math.atan(np.linalg.norm(v) / f_unit)) for v in (a, b)]
+            pairs.append(
+                {
+                    "f": f_unit * curves.radius / hw[1],
+                    "angles_deg": angles,
+                    "support": float(min(support_p, support_q)),
+                }
+            )
+    return pairs
+
+
+def _focal_from_vanishing_points(pairs: list[dict]) -> float | None:
+    """``f`` of the best-supported orthogonal pair, ``None`` if there is none."""
+    return max(pairs, key=lambda pair: pair["support"])["f"] if pairs else None
 
 
 def lam_from_k_diag(k_diag: float, f: float, hw: tuple[int, int]) -> float:
@@ -623,7 +639,10 @@ def estimate_lambda(
       ``None``), ``f`` (``None`` unless from vanishing points), ``f_for_lam`` (the ``f`` used for
       ``lam``), ``cx``, ``cy`` (normalized), ``n_curves`` (curves kept as lines),
       ``n_candidates``, ``n_points``, ``residual_px`` (rms line residual of the kept curves),
-      ``method``.
+      ``method``; with ``vanishing_points``, ``vanishing_pairs`` too: every orthogonal pair of
+      dominant vanishing points as ``{"f", "angles_deg", "support"}`` (``f`` is the
+      best-supported pair's; :func:`jaxcal.fusion.trusted_vanishing_focal` says which pairs fix
+      ``f`` well).
 
     Raises:
       ValueError: a malformed or tiny image, or too few curves to judge straightness.
@@ -640,7 +659,8 @@ def estimate_lambda(
     method = "lines+ovp" if vanishing_points else "lines"
     result = _distortion_result(curves, weights, k, hw, scale, method, len(curves_px))
     if vanishing_points:
-        result["f"] = _focal_from_vanishing_points(curves, k, weights > 0, working_hw)
+        result["vanishing_pairs"] = _vanishing_point_pairs(curves, k, weights > 0, working_hw)
+        result["f"] = _focal_from_vanishing_points(result["vanishing_pairs"])
     return _with_lam(result, f if f is not None else result["f"], hw)
 
 
