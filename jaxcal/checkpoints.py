@@ -15,6 +15,12 @@ The exported model (``export_safetensors``) is one ``.safetensors`` file: every 
 ``model`` under its ``/``-joined path (``params/backbone/conv1/kernel``), stored as bf16, fp16
 or fp32, with the training config JSON in the file's metadata. Loading it needs only
 ``safetensors`` and numpy — no pickle anywhere.
+
+An ensemble file (``export_ensemble``) holds several such models in one ``.safetensors``: member
+``i``'s arrays under ``member<i>/``, and in the metadata ``members``, the JSON list of each
+member's ``{"config", "step"}``. :func:`load_models_for_inference` reads either kind;
+:func:`jaxcal.load_predictor` averages an ensemble's members (:class:`jaxcal.inference.
+EnsemblePredictor`).
 """
 
 from __future__ import annotations
@@ -247,6 +253,57 @@ def export_safetensors(src_path, out_path, *, dtype: str = "bfloat16") -> pathli
     return out_path
 
 
+def export_ensemble(src_paths, out_path, *, dtype: str = "bfloat16") -> pathlib.Path:
+    """Write the models of ``src_paths`` (two or more, anything :func:`load_model_for_inference`
+    reads) to one ``.safetensors`` ensemble file in ``dtype``. Returns the written path."""
+    from safetensors.numpy import save_file
+
+    if dtype not in _EXPORT_DTYPES:
+        raise ValueError(f"dtype must be one of {sorted(_EXPORT_DTYPES)}, got {dtype!r}")
+    if len(src_paths) < 2:
+        raise ValueError(f"an ensemble needs at least two models, got {len(src_paths)}")
+    tensors, members = {}, []
+    for index, src in enumerate(src_paths):
+        model, config = load_model_for_inference(src)
+        _, state = split_model(model)
+        for name, value in _flatten(state).items():
+            tensors[f"member{index}/{name}"] = np.asarray(
+                np.asarray(value), dtype=_EXPORT_DTYPES[dtype]
+            )
+        members.append({"config": config, "step": training_step(src)})
+    out_path = pathlib.Path(out_path)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    metadata = {"format": EXPORT_FORMAT, "version": str(VERSION), "members": json.dumps(members)}
+    save_file(tensors, str(out_path), metadata=metadata)
+    return out_path
+
+
+def load_models_for_inference(path) -> list[tuple[nnx.Module, dict]]:
+    """``[(model, config), ...]``: the members of an ensemble file, or the one model of anything
+    else :func:`load_model_for_inference` reads."""
+    path = pathlib.Path(path)
+    if not path.is_file():
+        return [load_model_for_inference(path)]
+    metadata, tensors = _read_safetensors(path)
+    if "members" not in metadata:
+        return [_model_from_tensors(tensors, json.loads(metadata["config"]), path)]
+    try:
+        members = json.loads(metadata["members"])
+        configs = [member["config"] for member in members]
+    except (ValueError, TypeError, KeyError):
+        raise CheckpointError(f"{path}: its ensemble metadata is not a list of members") from None
+    models = []
+    for index in range(len(configs)):
+        prefix = f"member{index}/"
+        own = {k[len(prefix) :]: v for k, v in tensors.items() if k.startswith(prefix)}
+        models.append(_model_from_tensors(own, configs[index], f"{path} member {index}"))
+    prefixes = tuple(f"member{index}/" for index in range(len(configs)))
+    stray = [name for name in tensors if not name.startswith(prefixes)]
+    if stray:
+        raise CheckpointError(f"{path}: {stray[0]} belongs to no member of the ensemble")
+    return models
+
+
 def training_step(path) -> int | None:
     """The training step of the model at ``path``: the orbax checkpoint's step (the latest for
     a workdir or manager directory), or the ``step`` an exported file records (``None`` when it
@@ -266,7 +323,8 @@ def training_step(path) -> int | None:
         manager.close()
 
 
-def _load_safetensors_model(path: pathlib.Path):
+def _read_safetensors(path: pathlib.Path) -> tuple[dict, dict]:
+    """``(metadata, tensors)`` of a jaxcal model file; :class:`CheckpointError` otherwise."""
     from safetensors import SafetensorError, safe_open
 
     try:
@@ -277,21 +335,25 @@ def _load_safetensors_model(path: pathlib.Path):
         raise CheckpointError(
             f"{path} is not a readable safetensors file: {_one_line(error)}"
         ) from None
-    if metadata.get("format") != EXPORT_FORMAT or "config" not in metadata:
+    if metadata.get("format") != EXPORT_FORMAT or not {"config", "members"} & set(metadata):
         raise CheckpointError(f"{path} is not a jaxcal model file (no jaxcal config metadata)")
-    config = json.loads(metadata["config"])
+    return metadata, tensors
+
+
+def _model_from_tensors(tensors: dict, config: dict, where) -> tuple[nnx.Module, dict]:
+    """The model ``config`` describes, its state from ``tensors`` (``/``-joined names)."""
     graphdef, target = abstract_model_state(config)
     flat_target = _flatten(target)
     missing = sorted(set(flat_target) - set(tensors))
     unexpected = sorted(set(tensors) - set(flat_target))
     if missing or unexpected:
         raise CheckpointError(
-            f"{path} does not match its config: missing {missing[:3]}, unexpected {unexpected[:3]}"
+            f"{where} does not match its config: missing {missing[:3]}, unexpected {unexpected[:3]}"
         )
     for name, spec in flat_target.items():
         if tuple(tensors[name].shape) != tuple(spec.shape):
             raise CheckpointError(
-                f"{path}: {name} has shape {tensors[name].shape}, expected {spec.shape}"
+                f"{where}: {name} has shape {tensors[name].shape}, expected {spec.shape}"
             )
     state = jax.tree_util.tree_map_with_path(
         lambda key_path, _: tensors[_path_name(key_path)], target
@@ -299,27 +361,48 @@ def _load_safetensors_model(path: pathlib.Path):
     return merge_model(graphdef, _as_float32(state)), config
 
 
+def _load_safetensors_model(path: pathlib.Path):
+    metadata, tensors = _read_safetensors(path)
+    if "config" not in metadata:
+        raise CheckpointError(
+            f"{path} is an ensemble of {len(json.loads(metadata['members']))} models, not one "
+            "(jaxcal.checkpoints.load_models_for_inference reads it)"
+        )
+    return _model_from_tensors(tensors, json.loads(metadata["config"]), path)
+
+
 def _path_name(key_path) -> str:
     return "/".join(str(getattr(k, "key", getattr(k, "idx", k))) for k in key_path)
 
 
 def main(argv=None) -> int:
-    """``python -m jaxcal.checkpoints export SRC OUT.safetensors [--dtype D]``."""
+    """``python -m jaxcal.checkpoints export SRC OUT.safetensors [--dtype D]``, or
+    ``ensemble OUT.safetensors SRC SRC... [--dtype D]``."""
     import argparse
     import sys
 
     parser = argparse.ArgumentParser(
         prog="python -m jaxcal.checkpoints",
-        description="Export a training checkpoint to one .safetensors model file.",
+        description="Export a training checkpoint (or an ensemble of them) to one .safetensors "
+        "model file.",
     )
     commands = parser.add_subparsers(dest="command", required=True)
     export = commands.add_parser("export", help="checkpoint -> .safetensors (config in metadata)")
     export.add_argument("src", help="training workdir, orbax checkpoint directory or step")
     export.add_argument("out", help="the .safetensors file to write")
     export.add_argument("--dtype", default="bfloat16", choices=sorted(_EXPORT_DTYPES))
+    ensemble = commands.add_parser(
+        "ensemble", help="two or more checkpoints -> one .safetensors ensemble (averaged)"
+    )
+    ensemble.add_argument("out", help="the .safetensors file to write")
+    ensemble.add_argument("src", nargs="+", help="training workdirs, checkpoints or model files")
+    ensemble.add_argument("--dtype", default="bfloat16", choices=sorted(_EXPORT_DTYPES))
     args = parser.parse_args(argv)
     try:
-        out = export_safetensors(args.src, args.out, dtype=args.dtype)
+        if args.command == "ensemble":
+            out = export_ensemble(args.src, args.out, dtype=args.dtype)
+        else:
+            out = export_safetensors(args.src, args.out, dtype=args.dtype)
     except ValueError as error:
         print(f"error: {error}", file=sys.stderr)
         return 2

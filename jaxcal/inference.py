@@ -220,6 +220,57 @@ class Predictor:
         return self._predict(self._state, self.check_images(images))
 
 
+def average_cameras(cameras) -> Camera:
+    """One :class:`Camera` from several estimates of the same images: ``f`` their geometric
+    mean (its errors are relative), ``cx``, ``cy`` and ``lam`` their arithmetic means."""
+    fields = {name: jnp.stack([getattr(c, name) for c in cameras]) for name in PARAMETER_NAMES}
+    return Camera(
+        jnp.exp(jnp.mean(jnp.log(fields["f"]), axis=0)),
+        *(jnp.mean(fields[name], axis=0) for name in ("cx", "cy", "lam")),
+    )
+
+
+class EnsemblePredictor:
+    """Several :class:`Predictor` of one input aspect, their estimates averaged
+    (:func:`average_cameras`); used like one. Networks that see the image differently (another
+    input size) err differently, and the average errs less: the shipped file and its 96 x 288
+    fine-tune read the synthetic KITTI-like `f` to 0.069 together, 0.076 and 0.073 apart
+    (experiments/calibration/README.md, "Ensembles").
+
+    Attributes are the first member's (``config``, ``net_hw``, ``input_blur``, ``mirror``) but
+    ``checkpoint``, ``members`` and ``trained_focal_range`` (the members' common range)."""
+
+    def __init__(self, members, checkpoint: str):
+        members = list(members)
+        if len(members) < 2:
+            raise ValueError(f"an ensemble needs at least two members, got {len(members)}")
+        aspects = {round(m.net_hw[1] / m.net_hw[0], 6) for m in members}
+        if len(aspects) > 1:
+            sizes = ", ".join(f"{m.net_hw[1]}x{m.net_hw[0]}" for m in members)
+            raise ValueError(f"{checkpoint}: ensemble members see different aspects ({sizes})")
+        self.members = members
+        self.checkpoint = checkpoint
+        first = members[0]
+        self.config, self.net_hw, self.input_blur = first.config, first.net_hw, first.input_blur
+        lows, highs = zip(*(m.trained_focal_range for m in members), strict=True)
+        self.trained_focal_range = (max(lows), min(highs))
+
+    @property
+    def mirror(self) -> bool:
+        return self.members[0].mirror
+
+    @property
+    def traces(self) -> int:
+        return sum(member.traces for member in self.members)
+
+    def check_images(self, images, name: str = "images"):
+        return self.members[0].check_images(images, name)
+
+    def __call__(self, images) -> Camera:
+        images = self.check_images(images)
+        return average_cameras([member(images) for member in self.members])
+
+
 def trained_focal_range(config: dict) -> tuple[float, float]:
     """The normalized ``f`` a training ``config``'s synthetic cameras were drawn from: its
     ``synthesis_ranges``, else (checkpoints from before they existed) its ``ranges``."""
@@ -239,13 +290,15 @@ def focal_edge(f: float, focal_range: tuple[float, float], margin: float = FOCAL
     return None
 
 
-def load_predictor(checkpoint=None, *, mirror: bool = True) -> Predictor:
+def load_predictor(checkpoint=None, *, mirror: bool = True) -> Predictor | EnsemblePredictor:
     """A :class:`Predictor` from a training workdir, an orbax checkpoint or an exported
-    ``.safetensors`` model; ``None`` loads the model shipped in the package. ``mirror`` (default)
-    averages each prediction with the mirrored image's (:func:`mirror_averaged`: lower ``lam``
-    and ``f`` errors for the shipped model, experiments/calibration/README.md) at twice the
-    network's work; ``False`` gives the network alone."""
-    from jaxcal.checkpoints import load_model_for_inference
+    ``.safetensors`` model (an :class:`EnsemblePredictor` from an ensemble file,
+    ``python -m jaxcal.checkpoints ensemble``); ``None`` loads the model shipped in the package.
+    ``mirror`` (default) averages each prediction with the mirrored image's
+    (:func:`mirror_averaged`: lower ``lam`` and ``f`` errors for the shipped model,
+    experiments/calibration/README.md) at twice the network's work; ``False`` gives the network
+    alone."""
+    from jaxcal.checkpoints import load_models_for_inference
 
     if checkpoint is None:
         if not DEFAULT_CHECKPOINT.is_file():
@@ -255,8 +308,9 @@ def load_predictor(checkpoint=None, *, mirror: bool = True) -> Predictor:
                 "(--checkpoint DIR)"
             )
         checkpoint = DEFAULT_CHECKPOINT
-    model, config = load_model_for_inference(checkpoint)
-    return Predictor(model, config, str(checkpoint), mirror=mirror)
+    loaded = load_models_for_inference(checkpoint)
+    members = [Predictor(model, config, str(checkpoint), mirror=mirror) for model, config in loaded]
+    return members[0] if len(members) == 1 else EnsemblePredictor(members, str(checkpoint))
 
 
 # ---- sequences ---------------------------------------------------------------------------

@@ -452,3 +452,25 @@ def test_a_reading_at_the_end_of_the_trained_cameras_is_noted(tmp_path, capsys, 
     code, _, err = _run(capsys, image, "--checkpoint", edge, "--quiet")
     assert code == 0
     assert "note: 1 of 1 image(s) read f at the wide end of the cameras" in err
+
+
+def test_an_ensemble_file_calibrates_as_the_average_of_its_members(tmp_path, capsys, checkpoint):
+    from jaxcal.checkpoints import export_ensemble
+
+    other = write_tiny_checkpoint(tmp_path / "other.safetensors", seed=5)
+    ensemble = export_ensemble([checkpoint, other], tmp_path / "pair.safetensors", dtype="float32")
+    image = _write_png(tmp_path / "a.png", _smooth_image(HW, 1))
+    readings = {}
+    for name, model in (("one", checkpoint), ("two", other), ("pair", ensemble)):
+        argv = (image, "--checkpoint", model, "--method", "network", "--json", "-", "--quiet")
+        code, out, err = _run(capsys, *argv)
+        assert code == 0, err
+        document = export.validate_document(json.loads(out))
+        readings[name] = document["images"][0]
+    assert document["checkpoint"] == str(ensemble)
+    assert readings["pair"]["f"] == pytest.approx(
+        (readings["one"]["f"] * readings["two"]["f"]) ** 0.5, rel=1e-5
+    )
+    for key in ("cx", "cy", "lam"):
+        mean = 0.5 * (readings["one"][key] + readings["two"][key])
+        assert readings["pair"][key] == pytest.approx(mean, rel=1e-5, abs=1e-7)

@@ -202,3 +202,50 @@ def test_export_command_line(tmp_path, capsys):
     assert config["width"] == 4
     assert checkpoints.main(["export", str(tmp_path / "missing"), str(out)]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+def test_ensemble_file_holds_each_member_at_the_stored_precision(tmp_path, capsys):
+    states = [_model_state(seed) for seed in (0, 1)]
+    for index, (_, state) in enumerate(states):
+        _save(tmp_path / f"run{index}" / "checkpoints", 3 + index, state)
+    out = tmp_path / "ensemble.safetensors"
+    sources = [str(tmp_path / "run0"), str(tmp_path / "run1")]
+    assert checkpoints.main(["ensemble", str(out), *sources, "--dtype", "bfloat16"]) == 0
+    members = checkpoints.load_models_for_inference(out)
+    assert len(members) == 2
+    for (graphdef, state), (model, config) in zip(states, members, strict=True):
+        assert config == json.loads(json.dumps(CONFIG))
+        rounded = jax.tree.map(
+            lambda x: np.asarray(x).astype(ml_dtypes.bfloat16).astype(np.float32), state
+        )
+        expected = _predict(checkpoints.merge_model(graphdef, rounded))
+        for key, value in _predict(model).items():
+            np.testing.assert_array_equal(value, expected[key])
+    # A single model file reads as a list of one; an ensemble is refused where one is expected.
+    single = checkpoints.export_safetensors(sources[0], tmp_path / "one.safetensors")
+    assert len(checkpoints.load_models_for_inference(single)) == 1
+    _one_line_error(out, "an ensemble of 2 models, not one")
+    assert checkpoints.main(["ensemble", str(out), sources[0]]) == 2
+    assert "at least two models" in capsys.readouterr().err
+
+
+def test_broken_ensemble_files_are_clear_errors(tmp_path):
+    from safetensors.numpy import save_file
+
+    _, state = _model_state()
+    _save(tmp_path / "run" / "checkpoints", 1, state)
+    out = checkpoints.export_ensemble([tmp_path / "run"] * 2, tmp_path / "ensemble.safetensors")
+    data = out.read_bytes()
+    out.write_bytes(data[: len(data) // 2])
+    with pytest.raises(checkpoints.CheckpointError, match="not a readable safetensors file"):
+        checkpoints.load_models_for_inference(out)
+    meta = {"format": checkpoints.EXPORT_FORMAT, "version": "1", "members": "{not json"}
+    save_file({"w": np.ones(3, np.float32)}, str(tmp_path / "bad.safetensors"), metadata=meta)
+    with pytest.raises(checkpoints.CheckpointError, match="not a list of members"):
+        checkpoints.load_models_for_inference(tmp_path / "bad.safetensors")
+    # A member's arrays missing: named with the member.
+    meta["members"] = json.dumps([{"config": CONFIG, "step": 1}] * 2)
+    thin = tmp_path / "thin.safetensors"
+    save_file({"member0/w": np.ones(3, np.float32)}, str(thin), metadata=meta)
+    with pytest.raises(checkpoints.CheckpointError, match="member 0 does not match its config"):
+        checkpoints.load_models_for_inference(thin)

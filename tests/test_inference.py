@@ -281,3 +281,32 @@ def test_trained_focal_range_is_the_synthesis_range_else_the_heads():
 def test_focal_edge_is_a_fifth_of_either_end(f, edge):
     # 0.5 * 1.2 = 0.6 and 1.8 / 1.2 = 1.5: the margin is relative at both ends.
     assert inference.focal_edge(f, (0.5, 1.8)) == edge
+
+
+def test_ensemble_predicts_the_average_of_its_members(tmp_path):
+    paths = [write_tiny_checkpoint(tmp_path / f"m{seed}.safetensors", seed) for seed in (0, 1)]
+    out = checkpoints.export_ensemble(paths, tmp_path / "ensemble.safetensors", dtype="float32")
+    ensemble = inference.load_predictor(out, mirror=False)
+    assert isinstance(ensemble, inference.EnsemblePredictor) and len(ensemble.members) == 2
+    alone = [inference.load_predictor(p, mirror=False) for p in paths]
+    images = np.stack([_image((120, 400), seed) for seed in range(3)])
+    got = _fields(ensemble(images))
+    each = np.stack([_fields(predictor(images)) for predictor in alone])
+    assert not np.allclose(each[0], each[1])  # two different networks
+    np.testing.assert_allclose(got[0], np.sqrt(each[0, 0] * each[1, 0]), rtol=1e-5)
+    np.testing.assert_allclose(got[1:], each[:, 1:].mean(0), rtol=1e-5, atol=1e-7)
+    assert ensemble.net_hw == alone[0].net_hw and ensemble.mirror is False
+
+
+def test_ensemble_members_must_share_an_aspect():
+    model, config = tiny_model()
+    square = inference.Predictor(model, {**config, "image_hw": [64, 64]}, "square")
+    wide = inference.Predictor(model, config, "wide")
+    with pytest.raises(ValueError, match="different aspects"):
+        inference.EnsemblePredictor([wide, square], "pair")
+    with pytest.raises(ValueError, match="at least two members"):
+        inference.EnsemblePredictor([wide], "one")
+    # The members' common focal range: the narrower ends.
+    narrow = inference.Predictor(model, {**config, "synthesis_ranges": [["f", [0.7, 1.5]]]}, "n")
+    pair = inference.EnsemblePredictor([wide, narrow], "pair")
+    assert pair.trained_focal_range == (0.7, min(wide.trained_focal_range[1], 1.5))

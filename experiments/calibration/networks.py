@@ -36,13 +36,16 @@ class Network:
         if self.predictor is None:
             return {"available": False, "reason": self.reason}
         config = self.predictor.config
-        return {
+        described = {
             "available": True,
             "checkpoint": self.checkpoint,
             "preset": config.get("preset"),
             "image_hw": list(config.get("image_hw", [])),
             "mirror": self.predictor.mirror,
         }
+        if hasattr(self.predictor, "members"):  # an ensemble: image_hw is its first member's
+            described["members_image_hw"] = [list(m.net_hw) for m in self.predictor.members]
+        return described
 
 
 SHIPPED_NAME = "jaxcal/assets/model.safetensors"
