@@ -288,14 +288,16 @@ def test_ensemble_predicts_the_average_of_its_members(tmp_path):
     out = checkpoints.export_ensemble(paths, tmp_path / "ensemble.safetensors", dtype="float32")
     ensemble = inference.load_predictor(out, mirror=False)
     assert isinstance(ensemble, inference.EnsemblePredictor) and len(ensemble.members) == 2
-    alone = [inference.load_predictor(p, mirror=False) for p in paths]
     images = np.stack([_image((120, 400), seed) for seed in range(3)])
     got = _fields(ensemble(images))
-    each = np.stack([_fields(predictor(images)) for predictor in alone])
+    # Each member as its own file predicts (the members' weights round-trip exactly in float32:
+    # test_checkpoints); here the members already compiled are asked again.
+    each = np.stack([_fields(member(images)) for member in ensemble.members])
     assert not np.allclose(each[0], each[1])  # two different networks
     np.testing.assert_allclose(got[0], np.sqrt(each[0, 0] * each[1, 0]), rtol=1e-5)
     np.testing.assert_allclose(got[1:], each[:, 1:].mean(0), rtol=1e-5, atol=1e-7)
-    assert ensemble.net_hw == alone[0].net_hw and ensemble.mirror is False
+    assert ensemble.net_hw == ensemble.members[0].net_hw and ensemble.mirror is False
+    assert ensemble.traces == 2  # one compilation per member
 
 
 def test_ensemble_members_must_share_an_aspect():

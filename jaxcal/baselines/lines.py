@@ -437,13 +437,18 @@ def _undistorted_lines(curves: _CurveSet, k: float, kept: np.ndarray):
 
 
 def _vanishing_point_support(point, direction, centroid, length, max_angle):
-    """Which lines point at the homogeneous ``point`` within ``max_angle`` degrees, and the
-    support (their total length)."""
-    toward = point[:2][None, :] - point[2] * centroid
-    sine = np.abs(direction[:, 0] * toward[:, 1] - direction[:, 1] * toward[:, 0])
-    sine /= np.maximum(np.linalg.norm(toward, axis=1), 1e-12)
+    """Which lines point at the homogeneous ``point`` (``(3,)``, or ``(P, 3)`` for ``P`` points at
+    once) within ``max_angle`` degrees, and the support (their total length): ``(inliers (n,),
+    support)``, or ``((P, n), (P,))``."""
+    points = np.atleast_2d(point)
+    toward = points[:, None, :2] - points[:, None, 2:3] * centroid[None]
+    sine = np.abs(direction[:, 0] * toward[..., 1] - direction[:, 1] * toward[..., 0])
+    sine /= np.maximum(np.linalg.norm(toward, axis=-1), 1e-12)
     inliers = sine <= math.sin(math.radians(max_angle))
-    return inliers, float(length[inliers].sum())
+    support = (inliers * length).sum(axis=1)
+    if np.ndim(point) == 1:
+        return inliers[0], float(support[0])
+    return inliers, support
 
 
 def _dominant_vanishing_points(
@@ -459,20 +464,19 @@ def _dominant_vanishing_points(
         if len(index) < 2:
             break
         longest = index[np.argsort(-length[index])[:candidates]]
-        best, best_support = None, 0.0
-        for a_pos, a in enumerate(longest):
-            for b in longest[a_pos + 1 :]:
-                point = np.cross(lines[a], lines[b])
-                if np.linalg.norm(point) < 1e-12:
-                    continue
-                inliers, support = _vanishing_point_support(
-                    point, direction[index], centroid[index], length[index], max_angle
-                )
-                if support > best_support and inliers.sum() >= 3:
-                    best, best_support = point, support
-        if best is None:
+        first, second = np.triu_indices(len(longest), 1)
+        points = np.cross(lines[longest[first]], lines[longest[second]])
+        points = points[np.linalg.norm(points, axis=1) >= 1e-12]
+        if len(points) == 0:
             break
-        inliers, _ = _vanishing_point_support(
+        inliers, support = _vanishing_point_support(
+            points, direction[index], centroid[index], length[index], max_angle
+        )
+        support = np.where(inliers.sum(axis=1) >= 3, support, 0.0)
+        if support.max() <= 0.0:
+            break
+        best = points[int(np.argmax(support))]  # the first of equals, as a loop would take
+        inliers, best_support = _vanishing_point_support(
             best, direction[index], centroid[index], length[index], max_angle
         )
         members = index[inliers]
