@@ -136,6 +136,8 @@ def fuse_with_lines(
     has too few curves), ``n_curves``, ``weight`` (the lines' in ``lam``; 0 where not fused)."""
     from jaxcal.baselines.lines import estimate_lambda, lam_from_k_diag
 
+    if not (math.isfinite(f) and f > 0):
+        raise ValueError(f"f must be a positive finite focal length, got {f}")
     height, width = image.shape[:2]
     try:
         lines = estimate_lambda(image, centre=(cx * width, cy * height), f=f, vanishing_points=True)

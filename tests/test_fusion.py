@@ -48,6 +48,12 @@ def test_not_both_barrel_keeps_the_network(network_lam, lines_lam):
     assert fusion.fuse_lam(network_lam, lines_lam, 50) == (network_lam, 0.0)
 
 
+@pytest.mark.parametrize("f", [0.0, -0.5, float("nan")])
+def test_a_focal_length_that_is_not_positive_is_refused(f):
+    with pytest.raises(ValueError, match="f must be a positive finite focal length"):
+        fusion.fuse_with_lines(np.zeros((64, 192, 3), np.uint8), f, 0.5, 0.5, -0.3)
+
+
 def test_non_finite_readings_are_refused():
     with pytest.raises(ValueError, match="lines_lam must be finite"):
         fusion.fuse_lam(-0.3, float("nan"), 30)
