@@ -229,21 +229,30 @@ def _flatten(tree, prefix="") -> dict[str, np.ndarray]:
     return flat
 
 
+def _check_export_dtype(dtype: str) -> None:
+    if dtype not in _EXPORT_DTYPES:
+        raise ValueError(f"dtype must be one of {sorted(_EXPORT_DTYPES)}, got {dtype!r}")
+
+
+def _stored_tensors(model, dtype: str) -> dict[str, np.ndarray]:
+    """Every array of ``model``'s state under its ``/``-joined name, in ``dtype``."""
+    _, state = split_model(model)
+    return {
+        name: np.asarray(np.asarray(value), dtype=_EXPORT_DTYPES[dtype])
+        for name, value in _flatten(state).items()
+    }
+
+
 def export_safetensors(src_path, out_path, *, dtype: str = "bfloat16") -> pathlib.Path:
     """Write the model of ``src_path`` (anything :func:`load_model_for_inference` reads) to one
     ``.safetensors`` file in ``dtype`` (bfloat16 | float16 | float32), the config JSON and the
     training step (:func:`training_step`) in its metadata. Returns the written path."""
     from safetensors.numpy import save_file
 
-    if dtype not in _EXPORT_DTYPES:
-        raise ValueError(f"dtype must be one of {sorted(_EXPORT_DTYPES)}, got {dtype!r}")
+    _check_export_dtype(dtype)
     model, config = load_model_for_inference(src_path)
     step = training_step(src_path)
-    _, state = split_model(model)
-    tensors = {
-        name: np.asarray(np.asarray(value), dtype=_EXPORT_DTYPES[dtype])
-        for name, value in _flatten(state).items()
-    }
+    tensors = _stored_tensors(model, dtype)
     out_path = pathlib.Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)
     metadata = {"format": EXPORT_FORMAT, "version": str(VERSION), "config": json.dumps(config)}
@@ -258,18 +267,14 @@ def export_ensemble(src_paths, out_path, *, dtype: str = "bfloat16") -> pathlib.
     reads) to one ``.safetensors`` ensemble file in ``dtype``. Returns the written path."""
     from safetensors.numpy import save_file
 
-    if dtype not in _EXPORT_DTYPES:
-        raise ValueError(f"dtype must be one of {sorted(_EXPORT_DTYPES)}, got {dtype!r}")
+    _check_export_dtype(dtype)
     if len(src_paths) < 2:
         raise ValueError(f"an ensemble needs at least two models, got {len(src_paths)}")
     tensors, members = {}, []
     for index, src in enumerate(src_paths):
         model, config = load_model_for_inference(src)
-        _, state = split_model(model)
-        for name, value in _flatten(state).items():
-            tensors[f"member{index}/{name}"] = np.asarray(
-                np.asarray(value), dtype=_EXPORT_DTYPES[dtype]
-            )
+        for name, value in _stored_tensors(model, dtype).items():
+            tensors[f"member{index}/{name}"] = value
         members.append({"config": config, "step": training_step(src)})
     out_path = pathlib.Path(out_path)
     out_path.parent.mkdir(parents=True, exist_ok=True)

@@ -217,7 +217,11 @@ class Predictor:
     def __call__(self, images) -> Camera:
         """``images (B, H, W, 3)`` or ``(H, W, 3)``, uint8 or float in [0, 1] -> :class:`Camera`
         with ``(B,)`` fields in the images' normalized convention (``(1,)`` for one image)."""
-        return self._predict(self._state, self.check_images(images))
+        return self.predict_checked(self.check_images(images))
+
+    def predict_checked(self, images) -> Camera:
+        """:meth:`__call__` for images :meth:`check_images` has already returned."""
+        return self._predict(self._state, images)
 
 
 def average_cameras(cameras) -> Camera:
@@ -267,8 +271,8 @@ class EnsemblePredictor:
         return self.members[0].check_images(images, name)
 
     def __call__(self, images) -> Camera:
-        images = self.check_images(images)
-        return average_cameras([member(images) for member in self.members])
+        images = self.check_images(images)  # once: the members share the check
+        return average_cameras([member.predict_checked(images) for member in self.members])
 
 
 def trained_focal_range(config: dict) -> tuple[float, float]:

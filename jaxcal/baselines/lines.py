@@ -436,19 +436,14 @@ def _undistorted_lines(curves: _CurveSet, k: float, kept: np.ndarray):
     return lines[kept], direction[kept], centroid[kept], length[kept]
 
 
-def _vanishing_point_support(point, direction, centroid, length, max_angle):
-    """Which lines point at the homogeneous ``point`` (``(3,)``, or ``(P, 3)`` for ``P`` points at
-    once) within ``max_angle`` degrees, and the support (their total length): ``(inliers (n,),
-    support)``, or ``((P, n), (P,))``."""
-    points = np.atleast_2d(point)
+def _vanishing_point_support(points, direction, centroid, length, max_angle):
+    """Which lines point at each homogeneous point of ``points (P, 3)`` within ``max_angle``
+    degrees, and each point's support (their total length): ``(inliers (P, n), support (P,))``."""
     toward = points[:, None, :2] - points[:, None, 2:3] * centroid[None]
     sine = np.abs(direction[:, 0] * toward[..., 1] - direction[:, 1] * toward[..., 0])
     sine /= np.maximum(np.linalg.norm(toward, axis=-1), 1e-12)
     inliers = sine <= math.sin(math.radians(max_angle))
-    support = (inliers * length).sum(axis=1)
-    if np.ndim(point) == 1:
-        return inliers[0], float(support[0])
-    return inliers, support
+    return inliers, (inliers * length).sum(axis=1)
 
 
 def _dominant_vanishing_points(
@@ -475,11 +470,9 @@ def _dominant_vanishing_points(
         support = np.where(inliers.sum(axis=1) >= 3, support, 0.0)
         if support.max() <= 0.0:
             break
-        best = points[int(np.argmax(support))]  # the first of equals, as a loop would take
-        inliers, best_support = _vanishing_point_support(
-            best, direction[index], centroid[index], length[index], max_angle
-        )
-        members = index[inliers]
+        best = int(np.argmax(support))  # the first of equals, as a loop would take
+        best_support = float(support[best])
+        members = index[inliers[best]]
         weighted = lines[members] * np.sqrt(length[members])[:, None]
         point = np.linalg.svd(weighted)[2][-1]
         found.append((point, best_support))
