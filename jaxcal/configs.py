@@ -71,6 +71,10 @@ class TrainConfig:
     data: str = "streets"  # streets | kitti:DIR | folder:DIR
     source_records: int | None = None  # use only the first N training sources (None: all)
     source_options: tuple = ()  # (name, value) pairs for the training split's make_source
+    # Add one hand-held view (jaxcal.scenes viewpoint "handheld": any heading, tilted) of each of
+    # the first N training scenes after the driving views (streets data; 0: driving views only).
+    # A network that has seen only dash-camera views reads f from the street's perspective.
+    handheld_scenes: int = 0
     batch_size: int = 40  # synthetic images per step, over all devices and hosts
     variants: int = 1
     synthetic_per_source: int = 10
@@ -149,6 +153,10 @@ class TrainConfig:
             raise ValueError(
                 f"source_render_scale applies to rendered streets only, not {self.data!r}"
             )
+        if self.handheld_scenes < 0:
+            raise ValueError(f"handheld_scenes must be >= 0, got {self.handheld_scenes}")
+        if self.handheld_scenes and self.data != "streets":
+            raise ValueError(f"handheld_scenes applies to rendered streets only, not {self.data!r}")
         if not 1 <= self.supersample <= 8:
             raise ValueError(f"supersample must be an integer in [1, 8], got {self.supersample}")
         if not 0.0 <= self.input_blur <= MAX_INPUT_BLUR_PX:

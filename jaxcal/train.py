@@ -397,7 +397,8 @@ def streets_cache_dir() -> pathlib.Path:
 def make_data_source(config: TrainConfig, split: str):
     """``jaxcal.data.make_source(config.data, split=split, size=config.source_hw)``; plain
     ``streets`` is cached in :func:`streets_cache_dir`, ``source_options`` go to the training
-    split's source."""
+    split's source. With ``handheld_scenes`` the training split is the driving views (the first
+    ``source_records`` of them) followed by that many hand-held ones."""
     from jaxcal import data
 
     spec = f"streets:{streets_cache_dir()}" if config.data == "streets" else config.data
@@ -406,7 +407,17 @@ def make_data_source(config: TrainConfig, split: str):
         options["K"] = centred_intrinsics(config.source_hw, config.source_focal)
     if config.source_render_scale != 1:
         options["render_scale"] = config.source_render_scale
-    return data.make_source(spec, split=split, size=config.source_hw, **options)
+    source = data.make_source(spec, split=split, size=config.source_hw, **options)
+    if split != "train" or not config.handheld_scenes:
+        return source
+    handheld_options = {
+        **options,
+        "n_scenes": config.handheld_scenes,
+        "views_per_scene": 1,
+        "render_options": {**options.get("render_options", {}), "viewpoint": "handheld"},
+    }
+    handheld = data.make_source(spec, split=split, size=config.source_hw, **handheld_options)
+    return loader.ConcatDataSource([source, handheld], lengths=[config.source_records, None])
 
 
 class SelectSourceFields(loader.MapTransform):
@@ -417,8 +428,12 @@ class SelectSourceFields(loader.MapTransform):
 
 
 def num_train_sources(config: TrainConfig, source) -> int:
+    """The records the sampler draws from: the first ``source_records`` (all by default), or
+    with ``handheld_scenes`` all of them (the limit is on the driving part, already applied)."""
     n = len(source)
-    return n if config.source_records is None else min(n, config.source_records)
+    if config.source_records is None or config.handheld_scenes:
+        return n
+    return min(n, config.source_records)
 
 
 def make_train_loader(config: TrainConfig, source, *, num_records: int, distributed: bool):
@@ -980,6 +995,13 @@ def parse_args(argv=None) -> argparse.Namespace:
         "--scenes",
         type=int,
         help="street scenes in the training split (streets data; default: the preset's)",
+    )
+    parser.add_argument(
+        "--handheld-scenes",
+        type=int,
+        metavar="N",
+        help="add one hand-held view (any heading, tilted) of each of the first N training "
+        "scenes to the driving views (streets data)",
     )
     parser.add_argument("--seed", type=int)
     parser.add_argument("--source-records", type=int, help="train on the first N sources")

@@ -188,6 +188,28 @@ def test_street_views_at_the_source_focal(tmp_path):
         assert np.mean(np.abs(test_set.images[index] - reference)) < 1.0
 
 
+def test_hand_held_views_are_warps_of_the_hand_held_street_view(tmp_path):
+    """``viewpoint="handheld"`` renders the test views from a hand-held camera: the images are
+    warps of ``StreetsSource(render_options={"viewpoint": "handheld"})``'s view, cached apart
+    from the driving views."""
+    from jaxcal.data.streets import StreetsSource
+    from jaxcal.synth import centred_intrinsics
+
+    K = centred_intrinsics(SOURCE_HW, SOURCE_F)
+    options = dict(n_scenes=1, views_per_scene=1, variants=2, out_hw=OUT_HW, source_hw=SOURCE_HW)
+    test_set = data.synthetic_test_set(
+        **options, source_focal=SOURCE_F, viewpoint="handheld", cache_dir=str(tmp_path)
+    )
+    source = dict(size=SOURCE_HW, n_scenes=1, views_per_scene=1, K=K, cache_dir=tmp_path)
+    handheld_source = StreetsSource("test", render_options={"viewpoint": "handheld"}, **source)
+    handheld = handheld_source[0]  # the set's own cached view, not a second render
+    assert handheld_source.pool_dir() != StreetsSource("test", **source).pool_dir()
+    assert test_set.info["viewpoint"] == "handheld"
+    for index in range(2):
+        reference = _redistort_reference(handheld["image"], K, test_set.labels[index], OUT_HW)
+        assert np.mean(np.abs(test_set.images[index] - reference)) < 1.0
+
+
 def test_area_averaged_views_keep_the_cameras_and_labels(tmp_path):
     """``source_render_scale`` changes the renderer's sampling only: the same cameras and labels
     as the plain set, images warped from ``StreetsSource(..., render_scale=2)``'s view."""

@@ -9,6 +9,7 @@ import pytest
 
 from jaxcal.data.loader import (
     Batch,
+    ConcatDataSource,
     DataLoader,
     IndexSampler,
     InMemoryDataSource,
@@ -123,6 +124,23 @@ def test_in_memory_source_reads_each_record_once_and_batches_the_same():
     record = cached[3]
     record["image"] = None  # a transform replacing a field leaves the cache intact
     assert cached[3]["image"] is not None
+
+
+def test_concatenated_sources_serve_each_part_in_turn_within_its_limit():
+    a, b = TinySource(5), CountingSource(4)
+    joined = ConcatDataSource([a, b], lengths=[3, None])
+    assert len(joined) == 7
+    # The limit on the first part leaves the second reachable, each of its records read once.
+    assert [int(joined[key]["key"]) for key in range(7)] == [0, 1, 2, 0, 1, 2, 3]
+    assert b.reads == {key: 1 for key in range(4)}
+    assert repr(joined) == f"ConcatDataSource({a!r}[:3], {b!r}[:4])"
+    for key in (-1, 7):
+        with pytest.raises(IndexError, match="outside"):
+            joined[key]
+    with pytest.raises(ValueError, match="2 lengths for 1 sources"):
+        ConcatDataSource([a], lengths=[1, 2])
+    with pytest.raises(ValueError, match="at least one record"):
+        ConcatDataSource([a, b], lengths=[0, None])
 
 
 # ---- sampler and sharding ---------------------------------------------------------------

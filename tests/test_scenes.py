@@ -147,6 +147,44 @@ def test_cast_shadow_darkens_the_road():
     assert np.median(luma[shaded & near]) < 0.7 * np.median(luma[lit & near])
 
 
+def _view_angles(poses):
+    """Heading (0 along +Z), pitch (positive up) and the optical axes of camera-to-world poses."""
+    axis = poses[:, :3, 2]
+    return np.arctan2(axis[:, 0], axis[:, 2]), np.arcsin(-axis[:, 1])
+
+
+def test_hand_held_views_turn_anywhere_and_tilt_from_the_travel_lanes():
+    scene = sequences.scene_of(1000)
+
+    def poses(viewpoint):
+        options = sequences.RenderOptions(viewpoint=viewpoint)
+        return sequences.random_view_poses(scene, 400, np.random.default_rng(0), options)
+
+    drive, hand = poses("drive"), poses("handheld")
+    # Angle to the nearest street direction (the streets run along X and Z).
+    off_axis = [np.abs((h + math.pi / 4) % (math.pi / 2) - math.pi / 4) for h, _ in map(
+        _view_angles, (drive, hand))]  # fmt: skip
+    assert np.median(off_axis[0]) < math.radians(5.0)
+    assert np.mean(off_axis[1] > math.radians(20.0)) > 0.45  # uniform headings: 0.56
+    pitch_drive, pitch_hand = _view_angles(drive)[1], _view_angles(hand)[1]
+    assert np.abs(pitch_drive).max() <= 0.09 + 1e-9
+    assert pitch_hand.min() >= -0.21 - 1e-9 and pitch_hand.max() <= 0.44 + 1e-9
+    assert np.mean(pitch_hand > math.radians(10.0)) > 0.1  # looking up at a facade
+    assert np.all((-hand[:, 1, 3] >= 1.4) & (-hand[:, 1, 3] <= 1.9))
+    # No camera stands inside a building, car, lamp or any other box of the scene.
+    boxes = scene.boxes[: scene.n_boxes]
+    centres = hand[:, :3, 3]
+    inside = np.all(
+        (centres[:, None] > boxes[None, :, :3]) & (centres[:, None] < boxes[None, :, 3:]), -1
+    )
+    assert not inside.any()
+
+
+def test_an_unknown_viewpoint_is_refused():
+    with pytest.raises(ValueError, match="viewpoint must be one of"):
+        scenes.render_views(11, 1, size=HW, viewpoint="aerial")
+
+
 def test_views_are_deterministic_and_differ_between_seeds():
     a = scenes.render_views(11, 2, size=HW, view_seed=3, **FAST)
     b = scenes.render_views(11, 2, size=HW, view_seed=3, **FAST)

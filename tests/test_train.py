@@ -409,6 +409,36 @@ def test_source_focal_sets_the_rendered_intrinsics_of_every_split(tmp_path, monk
         dataclasses.replace(CONFIG, source_focal=0.4, data="folder:x").validate()
 
 
+def test_hand_held_scenes_follow_the_limited_driving_views(tmp_path, monkeypatch):
+    """--handheld-scenes N: the training split is the first --source-records driving views, then
+    one hand-held view of each of the first N scenes, all of them sampled; other splits and the
+    driving pool are as without it."""
+    from jaxcal.data.streets import split_seeds
+
+    monkeypatch.setenv("JAXCAL_CACHE", str(tmp_path))
+    argv = ["--preset", "cpu", "--scenes", "2000", "--source-records", "1500"]
+    args = train.parse_args([*argv, "--handheld-scenes", "300"])
+    config = train.resolve_config(args, tmp_path)
+    assert config.handheld_scenes == 300
+    assert config_from_dict(json.loads(json.dumps(config.to_json_dict()))) == config
+    source = train.make_data_source(config, "train")
+    assert len(source) == 1800 and train.num_train_sources(config, source) == 1800
+    drive, handheld = source._sources
+    plain = train.resolve_config(train.parse_args(argv), tmp_path)
+    assert drive.pool_dir() == train.make_data_source(plain, "train").pool_dir()
+    assert train.num_train_sources(plain, drive) == 1500
+    assert handheld.render_options == {"viewpoint": "handheld"} and handheld.K == drive.K
+    assert [handheld.scene_and_view(k) for k in (0, 299)] == [(1000, 0), (1299, 0)]
+    assert handheld.pool_dir() != drive.pool_dir()
+    assert list(handheld.seeds) == list(split_seeds("train", 300))
+    assert type(train.make_data_source(config, "val")) is type(drive)  # validation: driving views
+    with pytest.raises(ValueError, match="handheld_scenes applies to rendered streets only"):
+        folder = dict(data=f"folder:{tmp_path}", source_focal=None, source_render_scale=1)
+        dataclasses.replace(config, **folder).validate()
+    with pytest.raises(ValueError, match="handheld_scenes must be >= 0"):
+        dataclasses.replace(config, handheld_scenes=-1).validate()
+
+
 def test_sources_kept_in_memory_train_the_same_network(tmp_path):
     plain = _run(tmp_path / "plain")
     cached = _run(tmp_path / "cached", config=dataclasses.replace(CONFIG, cache_sources=True))

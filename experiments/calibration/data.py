@@ -76,6 +76,7 @@ def synthetic_test_set(
     batch_sources: int = 4,
     supersample: int = 1,
     split: str = "test",
+    viewpoint: str = "drive",
 ) -> TestSet:
     """``n_scenes x views_per_scene`` test-split views, ``variants`` random cameras each
     (``split="train"``: the first training scenes instead, to measure how much of the error is
@@ -88,7 +89,8 @@ def synthetic_test_set(
     source of ``{"image", "K"}`` records) replaces the streets source; the cameras come from
     ``jax.random.key(seed)``, one fold per batch of sources, ``f`` from ``focal_range`` (the
     paper's by default) and the rest from the paper's ranges; ``supersample`` goes to
-    :func:`jaxcal.synthesize`."""
+    :func:`jaxcal.synthesize`; ``viewpoint`` "handheld" renders the views as a person with a
+    camera takes them (``jaxcal.scenes.VIEWPOINTS``) instead of a dash camera."""
     import jax
 
     from jaxcal.synth import SynthesisRanges, synthesize
@@ -101,6 +103,8 @@ def synthetic_test_set(
 
         spec = "streets" if cache_dir is None else f"streets:{cache_dir}"
         options = {} if source_focal is None else {"K": centred_intrinsics(source_hw, source_focal)}
+        if viewpoint != "drive":  # drive views keep the pool keys they had before viewpoints
+            options["render_options"] = {"viewpoint": viewpoint}
         source = make_source(
             spec,
             split=split,
@@ -142,6 +146,7 @@ def synthetic_test_set(
         "out_hw": list(out_hw),
         "source_focal": source_focal,
         "source_render_scale": source_render_scale,
+        "viewpoint": viewpoint,
         "focal_range": None if focal_range is None else list(focal_range),
         "seed": seed,
         "supersample": supersample,

@@ -36,6 +36,7 @@ class CalibrationConfig:
     focal_range: tuple[float, float] | None = None  # the cameras' f (None: the paper's range)
     seed: int = 0
     split: str = "test"  # the street scenes of the synthetic set ("train": scenes trained on)
+    viewpoint: str = "drive"  # its views: a dash camera's, or "handheld" (jaxcal.scenes)
     methods: tuple[str, ...] = methods.METHODS
     checkpoints: tuple[str, ...] = ()
     mirror: bool = False  # average each network prediction with the mirrored image's
@@ -189,6 +190,7 @@ def run(config: CalibrationConfig, out: Path, argv: list[str], *, synthetic_sour
             focal_range=config.focal_range,
             seed=config.seed,
             split=config.split,
+            viewpoint=config.viewpoint,
             cache_dir=config.cache_dir or str(streets_cache_dir()),
             source=synthetic_source,
         )
@@ -255,6 +257,11 @@ def parse_args(argv):
         "to measure the gap to scenes never seen",
     )  # fmt: skip
     parser.add_argument(
+        "--viewpoint", default=None, choices=("drive", "handheld"),
+        help="the synthetic set's views: a dash camera's (drive) or hand-held ones (any "
+        "heading, tilted)",
+    )  # fmt: skip
+    parser.add_argument(
         "--source-hw", type=int, nargs=2, default=None, metavar=("H", "W"),
         help="rendered test views (375 1242)",
     )  # fmt: skip
@@ -296,6 +303,7 @@ def config_from_args(args) -> CalibrationConfig:
         "variants": args.variants,
         "seed": args.seed,
         "split": args.split,
+        "viewpoint": args.viewpoint,
         "source_hw": None if args.source_hw is None else tuple(args.source_hw),
         "source_focal": args.source_focal,
         "source_render_scale": args.source_render_scale,

@@ -99,6 +99,43 @@ class InMemoryDataSource:
         return repr(self._source)
 
 
+class ConcatDataSource:
+    """Records of several sources one after another (grain's ``concatenate``): key ``k`` of
+    the whole is key ``k - offset`` of the part it falls in. ``lengths`` takes only the first
+    records of each part (``None``: all of them), so that a limit on one source's records
+    leaves the next one's reachable."""
+
+    def __init__(self, sources, lengths=None):
+        self._sources = tuple(sources)
+        if not self._sources:
+            raise ValueError("ConcatDataSource needs at least one source")
+        lengths = [None] * len(self._sources) if lengths is None else list(lengths)
+        if len(lengths) != len(self._sources):
+            raise ValueError(f"{len(lengths)} lengths for {len(self._sources)} sources")
+        self._lengths = tuple(
+            len(source) if n is None else min(len(source), int(n))
+            for source, n in zip(self._sources, lengths, strict=True)
+        )
+        if min(self._lengths) < 1:
+            raise ValueError(f"every part needs at least one record, got lengths {self._lengths}")
+        self._starts = np.cumsum((0,) + self._lengths)
+
+    def __len__(self) -> int:
+        return int(self._starts[-1])
+
+    def __getitem__(self, record_key: int) -> Any:
+        key = int(record_key)
+        if not 0 <= key < len(self):
+            raise IndexError(f"record {key} outside [0, {len(self)})")
+        part = int(np.searchsorted(self._starts, key, side="right")) - 1
+        return self._sources[part][key - int(self._starts[part])]
+
+    def __repr__(self) -> str:
+        pairs = zip(self._sources, self._lengths, strict=True)
+        parts = ", ".join(f"{source!r}[:{n}]" for source, n in pairs)
+        return f"ConcatDataSource({parts})"
+
+
 # ---- sharding -------------------------------------------------------------------------------
 
 

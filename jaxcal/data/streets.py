@@ -260,6 +260,12 @@ def main(argv=None) -> int:
         default=1,
         help="render this much larger, area-average down (as --source-render-scale)",
     )
+    parser.add_argument(
+        "--viewpoint",
+        default="drive",
+        choices=("drive", "handheld"),
+        help="where the cameras stand and look (jaxcal.scenes.VIEWPOINTS; as --handheld-scenes)",
+    )
     parser.add_argument("--workers", type=int, default=0, help="rendering processes")
     args = parser.parse_args(argv)
     try:
@@ -271,6 +277,8 @@ def main(argv=None) -> int:
             K=None if args.focal is None else centred_intrinsics(args.size, args.focal),
             cache_dir=args.cache,
             render_scale=args.render_scale,
+            # drive views are the default: their pools keep the keys they had before viewpoints
+            render_options={} if args.viewpoint == "drive" else {"viewpoint": args.viewpoint},
         )
     except ValueError as error:
         parser.error(str(error))

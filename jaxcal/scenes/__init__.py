@@ -22,7 +22,13 @@ from jaxcal.scenes.rigs import (
     tum_to_poses,
     wide_K,
 )
-from jaxcal.scenes.sequences import MOTIONS, RenderOptions, render_sequence, render_views
+from jaxcal.scenes.sequences import (
+    MOTIONS,
+    VIEWPOINTS,
+    RenderOptions,
+    render_sequence,
+    render_views,
+)
 from jaxcal.scenes.shading import render_frame
 
 # Bumped whenever the same seeds and options render different pixels (caches key on it).
@@ -37,6 +43,7 @@ __all__ = [
     "SceneConfig",
     "Sensor",
     "TraceConfig",
+    "VIEWPOINTS",
     "kitti_K",
     "kitti_to_poses",
     "make_poses",

@@ -21,6 +21,10 @@ from jaxcal.scenes import appearance, layout, raycast, rigs, shading
 from jaxcal.scenes.appearance import Look, Sensor
 
 MOTIONS = ("drive", "forward", "lateral", "rotate")
+# Where render_views puts its cameras: "drive" looks along the street from the travel lanes, as a
+# dash camera does; "handheld" stands in the same lanes but turns anywhere and tilts, as a
+# person taking a photograph does (facades seen at a slant or square on, looking up).
+VIEWPOINTS = ("drive", "handheld")
 FPS = 10.0
 
 
@@ -107,7 +111,8 @@ class RenderOptions:
     speed (10 m/s is 1 m a frame at 10 Hz); step_m: translation a frame for forward /
     lateral; rotate_deg: pan a frame for rotate; camera_height_m: None draws it (views) or
     uses 1.65 m; jitter_deg: amplitude of the smooth pitch / roll wobble of a drive;
-    moving_cars: let the traffic move with time.
+    moving_cars: let the traffic move with time; viewpoint: where ``render_views`` puts its
+    cameras (:data:`VIEWPOINTS`).
     """
 
     antialias: str = "quincunx"
@@ -123,6 +128,7 @@ class RenderOptions:
     camera_height_m: float | None = None
     jitter_deg: float = 0.3
     moving_cars: bool = True
+    viewpoint: str = "drive"
     scene_config: layout.SceneConfig = layout.SceneConfig()
 
     def trace_config(self) -> raycast.TraceConfig:
@@ -137,6 +143,8 @@ def _options(opts: dict) -> RenderOptions:
     options = RenderOptions(**opts)
     if options.batch < 1:
         raise ValueError(f"batch must be >= 1, got {options.batch}")
+    if options.viewpoint not in VIEWPOINTS:
+        raise ValueError(f"viewpoint must be one of {VIEWPOINTS}, got {options.viewpoint!r}")
     return options
 
 
@@ -382,40 +390,66 @@ def camera_poses(
     return rigs.make_poses(positions, headings), times
 
 
+def _lane_position(scene: layout.Scene, rng: np.random.Generator):
+    """A random point in the travel lanes of a random street, between its first and last
+    crossing (30 m beyond): ``(x, z)``, whether the street runs along ``X``, and its row."""
+    along_x = rng.random() < 0.5
+    table = scene.streets_z if along_x else scene.streets_x
+    street = table[int(rng.integers(scene.n_streets))]
+    span = scene.street_x_positions if along_x else scene.street_z_positions
+    along = rng.uniform(span[0] - 30.0, span[-1] + 30.0)
+    # Within the travel lanes, where a driving camera is (not in the parking lanes, which hold
+    # parked cars, nor on the sidewalks, which hold lamps, signs and trees).
+    travel = float(street[layout.S_LANES] * street[layout.S_LANE_W])
+    lateral = rng.uniform(-1, 1) * max(travel - 0.9, 0.3)
+    across = street[layout.S_POS] + lateral  # float32, as the pools rendered before have it
+    position = (along, across) if along_x else (across, along)
+    return position, along_x
+
+
+def _drive_angles(rng: np.random.Generator, along_x: bool, fixed_height: float | None):
+    """Heading along the street (either way) with a few degrees' spread (now and then up to
+    40), camera height 1.25 to 1.9 m, pitch and roll of a degree or two (drawn in this order:
+    the views rendered before the hand-held ones keep their pixels)."""
+    sign = 1.0 if rng.random() < 0.5 else -1.0
+    spread = rng.normal(0.0, math.radians(6.0)) if rng.random() < 0.85 else rng.uniform(-0.7, 0.7)
+    if along_x:
+        heading = (math.pi / 2 if sign > 0 else -math.pi / 2) + spread
+    else:
+        heading = (0.0 if sign > 0 else math.pi) + spread
+    height = fixed_height or rng.uniform(1.25, 1.9)
+    pitch = np.clip(rng.normal(0.0, math.radians(1.5)), -0.09, 0.09)
+    roll = np.clip(rng.normal(0.0, math.radians(1.0)), -0.07, 0.07)
+    return heading, pitch, roll, height
+
+
+def _handheld_angles(rng: np.random.Generator, along_x: bool, fixed_height: float | None):
+    """Any heading; eye height 1.4 to 1.9 m; pitch mostly level, up to 25 degrees up (a
+    facade, a tower) and 12 down; roll of a few degrees."""
+    heading = rng.uniform(-math.pi, math.pi)
+    height = fixed_height or rng.uniform(1.4, 1.9)
+    pitch = np.clip(rng.normal(math.radians(3.0), math.radians(8.0)), -0.21, 0.44)
+    roll = np.clip(rng.normal(0.0, math.radians(2.5)), -0.1, 0.1)
+    return heading, pitch, roll, height
+
+
 def random_view_poses(
     scene: layout.Scene, n_views: int, rng: np.random.Generator, options: RenderOptions
 ):
     """Independent random viewpoints on the streets of ``scene``: poses ``(N, 4, 4)``.
 
     Anywhere along a random street between its first and last crossing, laterally within the
-    travel lanes, looking along the street (either way) with a heading spread of a few degrees (now
-    and then up to 40), pitch and roll of a degree or two, camera height 1.25 to 1.9 m.
+    travel lanes. ``options.viewpoint`` "drive": looking along the street (either way) with a
+    heading spread of a few degrees (now and then up to 40), pitch and roll of a degree or two,
+    camera height 1.25 to 1.9 m. "handheld": any heading, pitch -12 to +25 degrees (3 up on
+    average), roll of a few degrees, height 1.4 to 1.9 m.
     """
+    angles = _handheld_angles if options.viewpoint == "handheld" else _drive_angles
     poses = np.zeros((n_views, 4, 4))
     for v in range(n_views):
-        along_x = rng.random() < 0.5
-        table = scene.streets_z if along_x else scene.streets_x
-        i = int(rng.integers(scene.n_streets))
-        street = table[i]
-        span = scene.street_x_positions if along_x else scene.street_z_positions
-        along = rng.uniform(span[0] - 30.0, span[-1] + 30.0)
-        # Within the travel lanes, where a driving camera is (not in the parking lanes).
-        travel = float(street[layout.S_LANES] * street[layout.S_LANE_W])
-        lateral = rng.uniform(-1, 1) * max(travel - 0.9, 0.3)
-        sign = 1.0 if rng.random() < 0.5 else -1.0
-        spread = (
-            rng.normal(0.0, math.radians(6.0)) if rng.random() < 0.85 else rng.uniform(-0.7, 0.7)
-        )
-        if along_x:
-            position = (along, street[layout.S_POS] + lateral)
-            heading = (math.pi / 2 if sign > 0 else -math.pi / 2) + spread
-        else:
-            position = (street[layout.S_POS] + lateral, along)
-            heading = (0.0 if sign > 0 else math.pi) + spread
-        height = options.camera_height_m or rng.uniform(1.25, 1.9)
-        pitch = np.clip(rng.normal(0.0, math.radians(1.5)), -0.09, 0.09)
-        roll = np.clip(rng.normal(0.0, math.radians(1.0)), -0.07, 0.07)
-        poses[v] = rigs.make_poses([[position[0], -height, position[1]]], heading, pitch, roll)[0]
+        (x, z), along_x = _lane_position(scene, rng)
+        heading, pitch, roll, height = angles(rng, along_x, options.camera_height_m)
+        poses[v] = rigs.make_poses([[x, -height, z]], heading, pitch, roll)[0]
     return poses
 
 
