@@ -74,6 +74,18 @@ it led three runs of four. At the paper's input (``--sizes 320x960 --rounds 3 --
 --variants jaxcal jaxcal-default-scheduler``, batch 4, idle cores): train 1.274 against 1.273
 img/s (0.77x PyTorch's 1.65 both), inference 5.03 against 5.06 (0.87x against 0.88x PyTorch's
 5.76): at 320x960 the scheduler changes nothing.
+
+Winograd's F(2x2, 3x3) for the 128-256 channel convolutions when they are evaluated
+(:mod:`jaxcal.winograd`; ``--variants jaxcal jaxcal-no-winograd``, idle cores; the training
+step differentiates, so it runs XLA's convolution either way): at 128x384 (``--rounds 3``)
+inference 22.0 against 19.6 img/s, **0.96x** against 0.85x PyTorch's 23.0, training 0.88x and
+0.89x. At 320x960, in the same run, inference 2.46 against 2.58 img/s (0.92x against 0.96x; its
+spread 2.36-3.09); run again with ``--rounds 5``, 3.31 against 3.06 img/s, **0.95x** against
+0.87x PyTorch's 3.49, training 1.03x and 1.04x. In a run that shared the cores with other work:
++12 % at 128x384 and +14 % at 320x960. So Winograd's algorithm gains about a tenth on inference
+in four runs of five and leaves it just under PyTorch's; the >= 1.0x target is still not met.
+The ``jaxcal-onednn`` variant changes nothing on this jaxlib: its compiled programs hold the
+same Eigen convolutions and no oneDNN call (XLA was built without oneDNN).
 """
 
 from __future__ import annotations
@@ -120,7 +132,7 @@ import numpy as np  # noqa: E402
 import optax  # noqa: E402
 from flax import nnx  # noqa: E402
 
-from jaxcal import checkpoints, compilation, models  # noqa: E402
+from jaxcal import checkpoints, compilation, models, winograd  # noqa: E402
 
 NAMES = ("cx", "cy", "f", "lam")
 
@@ -134,33 +146,44 @@ def _jaxcal_options(**extra) -> dict:
 
 
 # jaxcal variants: (compute dtype, XLA compiler options of the jitted programs, whether the
-# convolutions' inputs pass jaxcal's fusion barrier when differentiated).
+# convolutions' inputs pass jaxcal's fusion barrier when differentiated, whether the 128-256
+# channel convolutions evaluate through Winograd's algorithm, jaxcal.winograd).
 JAX_VARIANTS = {
     # jaxcal as it trains: YNNPACK keeps the reductions, the convolutions go to Eigen, the
     # concurrency scheduler (jaxcal.compilation), the fusion barrier on.
-    "jaxcal": ("float32", compilation.compiler_options(), True),
-    "jaxcal-bf16": ("bfloat16", compilation.compiler_options(), True),
+    "jaxcal": ("float32", compilation.compiler_options(), True, True),
+    "jaxcal-bf16": ("bfloat16", compilation.compiler_options(), True, True),
     # jaxcal's compiler options without the fusion barrier.
-    "jaxcal-no-barrier": ("float32", compilation.compiler_options(), False),
+    "jaxcal-no-barrier": ("float32", compilation.compiler_options(), False, True),
     # XLA's defaults: YNNPACK takes the convolutions too (its weight gradient is the slow case).
-    "jaxcal-xla-default": ("float32", None, False),
+    "jaxcal-xla-default": ("float32", None, False, True),
     # YNNPACK off: Eigen convolutions, XLA's own reductions (slow over the batch axes).
-    "jaxcal-ynn-off": ("float32", {"xla_cpu_experimental_ynn_fusion_type": ""}, False),
+    "jaxcal-ynn-off": ("float32", {"xla_cpu_experimental_ynn_fusion_type": ""}, False, True),
     # jaxcal before the concurrency scheduler joined its options (the figures above that name
     # ``jaxcal`` were measured so).
     "jaxcal-default-scheduler": (
         "float32",
         _jaxcal_options(xla_cpu_scheduler_type="CPU_SCHEDULER_TYPE_DEFAULT"),
         True,
+        True,
     ),
     # as jaxcal, with one more XLA lever each: 512-bit vectors in XLA's own loops, fast math,
     # the convolutions through oneDNN.
-    "jaxcal-vec512": ("float32", _jaxcal_options(xla_cpu_prefer_vector_width=512), True),
-    "jaxcal-fast-math": ("float32", _jaxcal_options(xla_cpu_enable_fast_math=True), True),
-    "jaxcal-onednn": ("float32", _jaxcal_options(xla_cpu_use_onednn=True), True),
+    "jaxcal-vec512": ("float32", _jaxcal_options(xla_cpu_prefer_vector_width=512), True, True),
+    "jaxcal-fast-math": ("float32", _jaxcal_options(xla_cpu_enable_fast_math=True), True, True),
+    "jaxcal-onednn": ("float32", _jaxcal_options(xla_cpu_use_onednn=True), True, True),
+    # as jaxcal, every convolution through XLA's own (jaxcal.winograd off).
+    "jaxcal-no-winograd": ("float32", compilation.compiler_options(), True, False),
 }
 # The figures above name jaxcal plus the concurrency scheduler so; it is in jaxcal's options now.
 JAX_VARIANTS["jaxcal-concurrent"] = JAX_VARIANTS["jaxcal"]
+
+
+def winograd_convolutions(enabled: bool):
+    """While tracing: jaxcal's Winograd convolutions as they are, or XLA's for all of them."""
+    if enabled:
+        return contextlib.nullcontext()
+    return unittest.mock.patch.object(winograd, "applies", lambda *args: False)
 
 
 def fusion_barrier(enabled: bool):
@@ -170,9 +193,10 @@ def fusion_barrier(enabled: bool):
     return unittest.mock.patch.object(compilation, "weight_gradient_input", lambda x: x)
 
 
-def jax_programs(hw, batch, compute_dtype, compiler_options=None, barrier=True):
+def jax_programs(hw, batch, compute_dtype, compiler_options=None, barrier=True, fast_conv=True):
     """``(train_step(state, images, labels) -> state, infer(state, images) -> outputs,
-    initial state)``, jitted with ``compiler_options``, with or without the fusion barrier."""
+    initial state)``, jitted with ``compiler_options``, with or without the fusion barrier and
+    the Winograd convolutions (``fast_conv``)."""
     model = models.create_model("deepsup", compute_dtype=compute_dtype, rngs=nnx.Rngs(0))
     graphdef, model_state = checkpoints.split_model(model)
     tx = optax.adam(1e-3)
@@ -183,7 +207,7 @@ def jax_programs(hw, batch, compute_dtype, compiler_options=None, barrier=True):
 
         def loss_fn(params):
             net = nnx.merge(graphdef, params, batch_stats)
-            with fusion_barrier(barrier):
+            with fusion_barrier(barrier), winograd_convolutions(fast_conv):
                 out = net(images, train=True)
             loss = sum(jnp.mean(jnp.abs(out[k] - labels[k])) / widths[k] for k in NAMES)
             return loss, nnx.to_pure_dict(nnx.state(net, nnx.BatchStat))
@@ -194,7 +218,8 @@ def jax_programs(hw, batch, compute_dtype, compiler_options=None, barrier=True):
 
     def infer(state, images):
         params, batch_stats, _ = state
-        return nnx.merge(graphdef, params, batch_stats)(images, train=False)
+        with winograd_convolutions(fast_conv):
+            return nnx.merge(graphdef, params, batch_stats)(images, train=False)
 
     state = (model_state["params"], model_state["batch_stats"], tx.init(model_state["params"]))
     return (
@@ -370,8 +395,8 @@ def measure(contenders: dict, batch: int, rounds: int, steps: int) -> dict:
 
 
 def jax_contenders(name, hw, batch, images, labels):
-    compute_dtype, options, barrier = JAX_VARIANTS[name]
-    train_step, infer, state = jax_programs(hw, batch, compute_dtype, options, barrier)
+    compute_dtype, options, barrier, fast_conv = JAX_VARIANTS[name]
+    train_step, infer, state = jax_programs(hw, batch, compute_dtype, options, barrier, fast_conv)
     holder = [state]
 
     def train():

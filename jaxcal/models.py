@@ -65,7 +65,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from jaxcal import compilation
+from jaxcal import compilation, winograd
 
 PARAMETER_NAMES = ("cx", "cy", "f", "lam")
 # The paper's training ranges (DESIGN.md); the offsets the heads predict are relative to these.
@@ -125,10 +125,38 @@ _he_fan_out = variance_scaling(2.0, "fan_out", "normal")
 class Conv(nnx.Conv):
     """``nnx.Conv`` whose input goes through :func:`jaxcal.compilation.weight_gradient_input`
     (on CPU, XLA would otherwise recompute the input's BatchNorm and ReLU inside a slow
-    transpose for the weight gradient)."""
+    transpose for the weight gradient). A padded 3x3 stride-1 convolution of 128-256 channels
+    in float32 on CPU, on a large enough image, evaluates through Winograd's algorithm
+    (:mod:`jaxcal.winograd`; XLA's own convolution where it is differentiated)."""
 
     def __call__(self, inputs: jax.Array) -> jax.Array:
-        return super().__call__(compilation.weight_gradient_input(inputs))
+        inputs = compilation.weight_gradient_input(inputs)
+        if self._winograd(inputs):
+            return winograd.conv3x3(inputs, self.kernel[...])
+        return super().__call__(inputs)
+
+    def _winograd(self, inputs: jax.Array) -> bool:
+        plain = (
+            self.kernel_size == (3, 3)
+            and tuple(np.broadcast_to(self.strides, 2)) == (1, 1)
+            and self.padding == ((1, 1), (1, 1))
+            and self.input_dilation in (1, None, (1, 1))
+            and self.kernel_dilation in (1, None, (1, 1))
+            and self.feature_group_count == 1
+            and not self.use_bias
+            and self.mask is None
+        )
+        dtypes = {inputs.dtype, self.kernel[...].dtype, jnp.dtype(self.dtype or inputs.dtype)}
+        return (
+            plain
+            and len(dtypes) == 1
+            and winograd.applies(
+                self.in_features,
+                self.out_features,
+                inputs.dtype,
+                winograd.output_blocks(inputs.shape),
+            )
+        )
 
 
 def _conv(in_features, out_features, kernel, *, strides=1, init=_he_fan_out, dtype, rngs):
