@@ -180,6 +180,24 @@ def test_hand_held_views_turn_anywhere_and_tilt_from_the_travel_lanes():
     assert not inside.any()
 
 
+def test_the_contact_sheet_renders_the_viewpoint_asked_for(tmp_path, monkeypatch):
+    from jaxcal.scenes import __main__ as cli
+
+    calls = []
+
+    def fake_views(seed, n_views, **options):
+        calls.append((seed, options))
+        return {"images": np.full((n_views, *HW, 3), seed, np.uint8)}
+
+    monkeypatch.setattr(sequences, "render_views", fake_views)
+    argv = ["sheet", str(tmp_path / "s.png"), "--seeds", "4", "5", "--size", *map(str, HW)]
+    assert cli.main([*argv, "--viewpoint", "handheld", "--example", str(tmp_path / "e.png")]) == 0
+    assert [seed for seed, _ in calls] == [4, 5]
+    assert all(options["viewpoint"] == "handheld" for _, options in calls)
+    assert (tmp_path / "s.png").is_file() and (tmp_path / "e.png").is_file()
+    assert cli.main(argv) == 0 and calls[-1][1]["viewpoint"] == "drive"
+
+
 def test_an_unknown_viewpoint_is_refused():
     with pytest.raises(ValueError, match="viewpoint must be one of"):
         scenes.render_views(11, 1, size=HW, viewpoint="aerial")

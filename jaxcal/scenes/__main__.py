@@ -76,6 +76,12 @@ def _parser() -> argparse.ArgumentParser:
     sheet.add_argument("--columns", type=int, default=2)
     sheet.add_argument("--scale", type=float, default=0.4, help="each frame's size in the sheet")
     sheet.add_argument("--size", type=int, nargs=2, default=list(rigs.KITTI_HW), metavar=("H", "W"))
+    sheet.add_argument(
+        "--viewpoint",
+        choices=sequences.VIEWPOINTS,
+        default="drive",
+        help="where the cameras stand and look (drive: a dash camera; handheld: a photograph)",
+    )
     sheet.add_argument("--example", type=pathlib.Path, help="also save one view at full size")
     sheet.add_argument("--example-seed", type=int, help="the example's scene (default: the first)")
     return parser
@@ -95,8 +101,9 @@ def main(argv=None) -> int:
             write_sequence(args.out_dir, result)
             print(f"wrote {args.frames} frames to {args.out_dir}")
             return 0
+        options = {"size": tuple(args.size), "viewpoint": args.viewpoint}
         frames = [
-            sequences.render_views(seed, 1, size=tuple(args.size), view_seed=0)["images"][0]
+            sequences.render_views(seed, 1, view_seed=0, **options)["images"][0]
             for seed in _progress(args.seeds, len(args.seeds), "rendering")
         ]
         args.out.parent.mkdir(parents=True, exist_ok=True)
@@ -105,9 +112,7 @@ def main(argv=None) -> int:
         if args.example is not None:
             example = frames[0]
             if args.example_seed is not None:
-                example = sequences.render_views(args.example_seed, 1, size=tuple(args.size))[
-                    "images"
-                ][0]
+                example = sequences.render_views(args.example_seed, 1, **options)["images"][0]
             args.example.parent.mkdir(parents=True, exist_ok=True)
             cv2.imwrite(str(args.example), example[..., ::-1], [cv2.IMWRITE_PNG_COMPRESSION, 9])
         print(f"wrote {args.out}")
