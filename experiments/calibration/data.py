@@ -103,8 +103,9 @@ def synthetic_test_set(
 
         spec = "streets" if cache_dir is None else f"streets:{cache_dir}"
         options = {} if source_focal is None else {"K": centred_intrinsics(source_hw, source_focal)}
-        if viewpoint != "drive":  # drive views keep the pool keys they had before viewpoints
-            options["render_options"] = {"viewpoint": viewpoint}
+        from jaxcal.data.streets import viewpoint_render_options
+
+        options["render_options"] = viewpoint_render_options(viewpoint)
         source = make_source(
             spec,
             split=split,

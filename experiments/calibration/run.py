@@ -17,6 +17,7 @@ from pathlib import Path
 from experiments.calibration import data, figures, methods, metrics
 from experiments.calibration.networks import load_networks
 from experiments.calibration.report import experiment_parser, json_ready, write_outputs
+from jaxcal.scenes import VIEWPOINTS
 
 DEFAULT_OUT = Path(__file__).resolve().parent / "results"
 
@@ -257,7 +258,7 @@ def parse_args(argv):
         "to measure the gap to scenes never seen",
     )  # fmt: skip
     parser.add_argument(
-        "--viewpoint", default=None, choices=("drive", "handheld"),
+        "--viewpoint", default=None, choices=VIEWPOINTS,
         help="the synthetic set's views: a dash camera's (drive) or hand-held ones (any "
         "heading, tilted)",
     )  # fmt: skip

@@ -45,6 +45,13 @@ DEFAULT_SCENES = {"train": 1000, "val": 20, "test": 20}
 DEFAULT_VIEWS = {"train": 30, "val": 10, "test": 10}
 
 
+def viewpoint_render_options(viewpoint: str) -> dict:
+    """The render options of a pool of ``viewpoint`` views (``jaxcal.scenes.VIEWPOINTS``): none
+    for the drive views, the renderer's default, so that their pools keep the keys they had
+    before viewpoints existed."""
+    return {} if viewpoint == "drive" else {"viewpoint": viewpoint}
+
+
 def split_seeds(split: str, n_scenes: int) -> range:
     """The scene seeds of ``split``'s first ``n_scenes`` scenes."""
     if split not in SPLIT_SEEDS:
@@ -237,7 +244,8 @@ def main(argv=None) -> int:
     """``python -m jaxcal.data.streets --cache DIR``: render a split's pool ahead of training."""
     import argparse
 
-    from jaxcal.synth import centred_intrinsics  # jax: only here, not in the loader's workers
+    from jaxcal.scenes import VIEWPOINTS  # jax: only here, not in the loader's workers
+    from jaxcal.synth import centred_intrinsics
 
     parser = argparse.ArgumentParser(
         prog="python -m jaxcal.data.streets",
@@ -263,7 +271,7 @@ def main(argv=None) -> int:
     parser.add_argument(
         "--viewpoint",
         default="drive",
-        choices=("drive", "handheld"),
+        choices=VIEWPOINTS,
         help="where the cameras stand and look (jaxcal.scenes.VIEWPOINTS; as --handheld-scenes)",
     )
     parser.add_argument("--workers", type=int, default=0, help="rendering processes")
@@ -277,8 +285,7 @@ def main(argv=None) -> int:
             K=None if args.focal is None else centred_intrinsics(args.size, args.focal),
             cache_dir=args.cache,
             render_scale=args.render_scale,
-            # drive views are the default: their pools keep the keys they had before viewpoints
-            render_options={} if args.viewpoint == "drive" else {"viewpoint": args.viewpoint},
+            render_options=viewpoint_render_options(args.viewpoint),
         )
     except ValueError as error:
         parser.error(str(error))
