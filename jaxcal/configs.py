@@ -75,6 +75,10 @@ class TrainConfig:
     # the first N training scenes after the driving views (streets data; 0: driving views only).
     # A network that has seen only dash-camera views reads f from the street's perspective.
     handheld_scenes: int = 0
+    # Add one indoor view (viewpoint "indoor": inside a furnished room, jaxcal.scenes.rooms) of
+    # the room of each of the first N training seeds after those (0: none). Streets alone leave
+    # a photograph of a room without any view like it.
+    indoor_scenes: int = 0
     batch_size: int = 40  # synthetic images per step, over all devices and hosts
     variants: int = 1
     synthetic_per_source: int = 10
@@ -115,6 +119,11 @@ class TrainConfig:
             return self.max_steps
         return max(1, math.ceil(self.epochs * self.steps_per_epoch(num_sources)))
 
+    def extra_viewpoint_scenes(self, *, nonzero: bool = True) -> list[tuple[str, int]]:
+        """``(viewpoint, scenes)`` of the views added after the driving ones, in order."""
+        pairs = [("handheld", self.handheld_scenes), ("indoor", self.indoor_scenes)]
+        return [(name, n) for name, n in pairs if n or not nonzero]
+
     def validate(self) -> TrainConfig:
         """Raise ``ValueError`` on an inconsistent configuration."""
         if self.model not in ("deepsup", "multitask"):
@@ -153,10 +162,13 @@ class TrainConfig:
             raise ValueError(
                 f"source_render_scale applies to rendered streets only, not {self.data!r}"
             )
-        if self.handheld_scenes < 0:
-            raise ValueError(f"handheld_scenes must be >= 0, got {self.handheld_scenes}")
-        if self.handheld_scenes and self.data != "streets":
-            raise ValueError(f"handheld_scenes applies to rendered streets only, not {self.data!r}")
+        for name, count in self.extra_viewpoint_scenes(nonzero=False):
+            if count < 0:
+                raise ValueError(f"{name}_scenes must be >= 0, got {count}")
+            if count and self.data != "streets":
+                raise ValueError(
+                    f"{name}_scenes applies to rendered streets only, not {self.data!r}"
+                )
         if not 1 <= self.supersample <= 8:
             raise ValueError(f"supersample must be an integer in [1, 8], got {self.supersample}")
         if not 0.0 <= self.input_blur <= MAX_INPUT_BLUR_PX:

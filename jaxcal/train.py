@@ -397,8 +397,9 @@ def streets_cache_dir() -> pathlib.Path:
 def make_data_source(config: TrainConfig, split: str):
     """``jaxcal.data.make_source(config.data, split=split, size=config.source_hw)``; plain
     ``streets`` is cached in :func:`streets_cache_dir`, ``source_options`` go to the training
-    split's source. With ``handheld_scenes`` the training split is the driving views (the first
-    ``source_records`` of them) followed by that many hand-held ones."""
+    split's source. With ``handheld_scenes`` or ``indoor_scenes`` the training split is the
+    driving views (the first ``source_records`` of them) followed by that many hand-held views,
+    then that many indoor ones."""
     from jaxcal import data
 
     spec = f"streets:{streets_cache_dir()}" if config.data == "streets" else config.data
@@ -408,16 +409,20 @@ def make_data_source(config: TrainConfig, split: str):
     if config.source_render_scale != 1:
         options["render_scale"] = config.source_render_scale
     source = data.make_source(spec, split=split, size=config.source_hw, **options)
-    if split != "train" or not config.handheld_scenes:
+    extras = config.extra_viewpoint_scenes()
+    if split != "train" or not extras:
         return source
-    handheld_options = {
-        **options,
-        "n_scenes": config.handheld_scenes,
-        "views_per_scene": 1,
-        "render_options": {**options.get("render_options", {}), "viewpoint": "handheld"},
-    }
-    handheld = data.make_source(spec, split=split, size=config.source_hw, **handheld_options)
-    return loader.ConcatDataSource([source, handheld], lengths=[config.source_records, None])
+    parts = [source]
+    for viewpoint, n_scenes in extras:
+        extra_options = {
+            **options,
+            "n_scenes": n_scenes,
+            "views_per_scene": 1,
+            "render_options": {**options.get("render_options", {}), "viewpoint": viewpoint},
+        }
+        parts.append(data.make_source(spec, split=split, size=config.source_hw, **extra_options))
+    lengths = [config.source_records] + [None] * len(extras)
+    return loader.ConcatDataSource(parts, lengths=lengths)
 
 
 class SelectSourceFields(loader.MapTransform):
@@ -429,9 +434,9 @@ class SelectSourceFields(loader.MapTransform):
 
 def num_train_sources(config: TrainConfig, source) -> int:
     """The records the sampler draws from: the first ``source_records`` (all by default), or
-    with ``handheld_scenes`` all of them (the limit is on the driving part, already applied)."""
+    with added viewpoints all of them (the limit is on the driving part, already applied)."""
     n = len(source)
-    if config.source_records is None or config.handheld_scenes:
+    if config.source_records is None or config.extra_viewpoint_scenes():
         return n
     return min(n, config.source_records)
 
@@ -1002,6 +1007,13 @@ def parse_args(argv=None) -> argparse.Namespace:
         metavar="N",
         help="add one hand-held view (any heading, tilted) of each of the first N training "
         "scenes to the driving views (streets data)",
+    )
+    parser.add_argument(
+        "--indoor-scenes",
+        type=int,
+        metavar="N",
+        help="add one indoor view (inside a furnished room) of the room of each of the first N "
+        "training seeds after the driving and hand-held views (streets data)",
     )
     parser.add_argument("--seed", type=int)
     parser.add_argument("--source-records", type=int, help="train on the first N sources")

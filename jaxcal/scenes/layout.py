@@ -99,7 +99,9 @@ class Scene:
     (moving cars); box_flags (NB, 2) ``[casts_shadow, vehicle]``; ellipsoids (NE, 6)
     ``[cx, cy, cz, rx, ry, rz]``; ellipsoid_material (NE, 18); streets_x (S, 8) the streets
     running along ``Z`` (``S_POS`` is their ``X``), streets_z (S, 8) those along ``X``;
-    skyline (NS, 2) ``[elevation rad, brightness]`` of the far background by azimuth bin.
+    skyline (NS, 2) ``[elevation rad, brightness]`` of the far background by azimuth bin;
+    room (5,) ``[x0, z0, x1, z1, height]`` the inside of a room (``jaxcal.scenes.rooms``), or
+    None for a street scene.
     """
 
     seed: int
@@ -116,6 +118,7 @@ class Scene:
     n_ellipsoids: int
     n_streets: int
     urban: float
+    room: np.ndarray | None = None
 
     def arrays(self) -> dict[str, np.ndarray]:
         """The arrays the renderer takes, by name."""
@@ -751,6 +754,38 @@ def make_scene(seed: int, *, config: SceneConfig = SceneConfig()) -> Scene:
     _moving_cars(rng, builder, streets_z, n, along_x=True, span=span_x, density=density)
     _moving_cars(rng, builder, streets_x, n, along_x=False, span=span_z, density=density)
 
+    return scene_from_builder(
+        builder,
+        int(seed),
+        config,
+        streets_x=streets_x,
+        streets_z=streets_z,
+        skyline=_skyline(rng, config),
+        n_streets=n,
+        urban=urban,
+    )
+
+
+def _no_streets(config: SceneConfig) -> np.ndarray:
+    table = np.zeros((config.max_streets, STREET_COLUMNS), np.float32)
+    table[:, S_POS] = FAR_AWAY + np.arange(config.max_streets)
+    return table
+
+
+def scene_from_builder(
+    builder: _Builder,
+    seed: int,
+    config: SceneConfig,
+    *,
+    streets_x=None,
+    streets_z=None,
+    skyline=None,
+    n_streets: int = 0,
+    urban: float = 0.0,
+    room=None,
+) -> Scene:
+    """The primitives a builder collected, padded to the config's capacities (no streets,
+    no skyline unless given)."""
     far_box = np.array([FAR_AWAY, FAR_AWAY, FAR_AWAY, FAR_AWAY + 1, FAR_AWAY + 1, FAR_AWAY + 1])
     far_ell = np.array([FAR_AWAY, FAR_AWAY, FAR_AWAY, 1.0, 1.0, 1.0])
     return Scene(
@@ -769,13 +804,14 @@ def make_scene(seed: int, *, config: SceneConfig = SceneConfig()) -> Scene:
             np.zeros(MAT_SIZE),
             "ellipsoids",
         ),
-        streets_x=streets_x,
-        streets_z=streets_z,
-        skyline=_skyline(rng, config),
+        streets_x=_no_streets(config) if streets_x is None else streets_x,
+        streets_z=_no_streets(config) if streets_z is None else streets_z,
+        skyline=np.zeros((config.skyline_bins, 2), np.float32) if skyline is None else skyline,
         n_boxes=len(builder.boxes),
         n_ellipsoids=len(builder.ellipsoids),
-        n_streets=n,
+        n_streets=n_streets,
         urban=urban,
+        room=room,
     )
 
 
@@ -807,10 +843,8 @@ def scene_from_primitives(
     )
     if ellipsoid_material is None:
         ellipsoid_material = np.zeros((len(ellipsoids), MAT_SIZE), np.float32)
-    table = np.zeros((config.max_streets, STREET_COLUMNS), np.float32)
-    table[:, S_POS] = FAR_AWAY + np.arange(config.max_streets)
     if streets_x is None:
-        streets_x = table.copy()
+        streets_x = _no_streets(config)
         streets_x[0, [S_POS, S_HALF, S_LANE_W, S_LANES, S_CENTRE]] = (
             0.0,
             6.0,
@@ -818,33 +852,16 @@ def scene_from_primitives(
             1,
             CENTRE_DASHED_WHITE,
         )
-    if streets_z is None:
-        streets_z = table.copy()
-    far_box = np.array([FAR_AWAY, FAR_AWAY, FAR_AWAY, FAR_AWAY + 1, FAR_AWAY + 1, FAR_AWAY + 1])
-    far_ell = np.array([FAR_AWAY, FAR_AWAY, FAR_AWAY, 1.0, 1.0, 1.0])
-    n_boxes = len(boxes)
-    flags = [np.array([1.0, 0.0], np.float32)] * n_boxes
-    return Scene(
-        seed=0,
-        boxes=_pad(list(boxes), config.max_boxes, 6, far_box, "boxes"),
-        box_material=_pad(
-            list(box_material), config.max_boxes, MAT_SIZE, np.zeros(MAT_SIZE), "boxes"
-        ),
-        box_velocity=np.zeros((config.max_boxes, 3), np.float32),
-        box_flags=_pad(flags, config.max_boxes, 2, np.zeros(2), "boxes"),
-        ellipsoids=_pad(list(ellipsoids), config.max_ellipsoids, 6, far_ell, "ellipsoids"),
-        ellipsoid_material=_pad(
-            list(ellipsoid_material),
-            config.max_ellipsoids,
-            MAT_SIZE,
-            np.zeros(MAT_SIZE),
-            "ellipsoids",
-        ),
+    builder = _Builder(np.random.default_rng(0))
+    for box, mat in zip(boxes, box_material):
+        builder.box(box[:3], box[3:], mat)
+    for ellipsoid, mat in zip(ellipsoids, ellipsoid_material):
+        builder.ellipsoid(ellipsoid[:3], ellipsoid[3:], mat)
+    return scene_from_builder(
+        builder,
+        0,
+        config,
         streets_x=np.asarray(streets_x, np.float32),
-        streets_z=np.asarray(streets_z, np.float32),
-        skyline=np.zeros((config.skyline_bins, 2), np.float32),
-        n_boxes=n_boxes,
-        n_ellipsoids=len(ellipsoids),
+        streets_z=None if streets_z is None else np.asarray(streets_z, np.float32),
         n_streets=1,
-        urban=0.0,
     )

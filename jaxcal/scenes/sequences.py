@@ -17,14 +17,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from jaxcal.data.images import check_size
-from jaxcal.scenes import appearance, layout, raycast, rigs, shading
+from jaxcal.scenes import appearance, layout, raycast, rigs, rooms, shading
 from jaxcal.scenes.appearance import Look, Sensor
 
 MOTIONS = ("drive", "forward", "lateral", "rotate")
 # Where render_views puts its cameras: "drive" looks along the street from the travel lanes, as a
 # dash camera does; "handheld" stands in the same lanes but turns anywhere and tilts, as a
-# person taking a photograph does (facades seen at a slant or square on, looking up).
-VIEWPOINTS = ("drive", "handheld")
+# person taking a photograph does (facades seen at a slant or square on, looking up); "indoor"
+# stands inside a furnished room of the seed (jaxcal.scenes.rooms) instead of on its streets.
+VIEWPOINTS = ("drive", "handheld", "indoor")
 FPS = 10.0
 
 
@@ -433,17 +434,69 @@ def _handheld_angles(rng: np.random.Generator, along_x: bool, fixed_height: floa
     return heading, pitch, roll, height
 
 
+ROOM_WALL_CLEARANCE_M = 0.45
+ROOM_FURNITURE_CLEARANCE_M = 0.3
+
+
+ROOM_VIEW_DEPTH_M = 1.8
+
+
+def _distance_to_wall(x, z, heading, room) -> float:
+    """Horizontal distance from ``(x, z)`` along ``heading`` to the room's walls."""
+    x0, z0, x1, z1 = room[:4]
+    dx, dz = math.sin(heading), math.cos(heading)
+    tx = (x1 - x) / dx if dx > 1e-9 else (x0 - x) / dx if dx < -1e-9 else math.inf
+    tz = (z1 - z) / dz if dz > 1e-9 else (z0 - z) / dz if dz < -1e-9 else math.inf
+    return min(tx, tz)
+
+
+def _room_pose(scene: layout.Scene, rng: np.random.Generator, fixed_height: float | None):
+    """A camera inside the room of ``scene``: at least 0.45 m from its walls and 0.3 m from
+    any furniture, 0.9 to 1.8 m above the floor (at least 0.3 m below the ceiling), heading
+    anywhere that looks at least 1.8 m across the room (a photograph frames the room, not the
+    wall in front of it), pitch mostly a little down (a table, a shelf; -20 to +15 degrees),
+    roll of a few degrees."""
+    x0, z0, x1, z1, height = (float(v) for v in scene.room)
+    boxes = scene.boxes[: scene.n_boxes].astype(np.float64)
+    best, best_clearance = None, -1.0
+    for _ in range(200):  # the most open of the tries, if none is clear (a crowded room)
+        x = rng.uniform(x0 + ROOM_WALL_CLEARANCE_M, x1 - ROOM_WALL_CLEARANCE_M)
+        z = rng.uniform(z0 + ROOM_WALL_CLEARANCE_M, z1 - ROOM_WALL_CLEARANCE_M)
+        h = fixed_height or rng.uniform(0.9, min(1.8, height - 0.3))
+        centre = np.array([x, -h, z])
+        gap = np.maximum(np.maximum(boxes[:, :3] - centre, centre - boxes[:, 3:]), 0.0)
+        clearance = float(np.sqrt((gap * gap).sum(-1)).min())
+        if clearance > best_clearance:
+            best, best_clearance = centre, clearance
+        if clearance >= ROOM_FURNITURE_CLEARANCE_M:
+            break
+    centre = best
+    x, z = centre[0], centre[2]
+    headings = rng.uniform(-math.pi, math.pi, 32)
+    depths = [_distance_to_wall(x, z, a, scene.room) for a in headings]
+    deep = [a for a, depth in zip(headings, depths) if depth >= ROOM_VIEW_DEPTH_M]
+    heading = deep[0] if deep else headings[int(np.argmax(depths))]
+    pitch = np.clip(rng.normal(math.radians(-3.0), math.radians(7.0)), -0.35, 0.26)
+    roll = np.clip(rng.normal(0.0, math.radians(2.5)), -0.1, 0.1)
+    return rigs.make_poses([centre], heading, pitch, roll)[0]
+
+
 def random_view_poses(
     scene: layout.Scene, n_views: int, rng: np.random.Generator, options: RenderOptions
 ):
-    """Independent random viewpoints on the streets of ``scene``: poses ``(N, 4, 4)``.
+    """Independent random viewpoints in ``scene``: poses ``(N, 4, 4)``.
 
-    Anywhere along a random street between its first and last crossing, laterally within the
-    travel lanes. ``options.viewpoint`` "drive": looking along the street (either way) with a
-    heading spread of a few degrees (now and then up to 40), pitch and roll of a degree or two,
-    camera height 1.25 to 1.9 m. "handheld": any heading, pitch -12 to +25 degrees (3 up on
-    average), roll of a few degrees, height 1.4 to 1.9 m.
+    On the streets (``options.viewpoint`` "drive" or "handheld"): anywhere along a random
+    street between its first and last crossing, laterally within the travel lanes. "drive":
+    looking along the street (either way) with a heading spread of a few degrees (now and then
+    up to 40), pitch and roll of a degree or two, camera height 1.25 to 1.9 m. "handheld": any
+    heading, pitch -12 to +25 degrees (3 up on average), roll of a few degrees, height 1.4 to
+    1.9 m. "indoor" (a room scene): see ``_room_pose``.
     """
+    if options.viewpoint == "indoor":
+        if scene.room is None:
+            raise ValueError("the indoor viewpoint needs a room scene (jaxcal.scenes.rooms)")
+        return np.stack([_room_pose(scene, rng, options.camera_height_m) for _ in range(n_views)])
     angles = _handheld_angles if options.viewpoint == "handheld" else _drive_angles
     poses = np.zeros((n_views, 4, 4))
     for v in range(n_views):
@@ -460,6 +513,12 @@ def random_view_poses(
 def scene_of(seed: int, config: layout.SceneConfig | None = None) -> layout.Scene:
     """``layout.make_scene`` cached by seed: a data source asks for views of a scene often."""
     return layout.make_scene(seed, config=config or layout.SceneConfig())
+
+
+@functools.lru_cache(maxsize=16)
+def room_of(seed: int, config: layout.SceneConfig | None = None) -> layout.Scene:
+    """``rooms.make_room`` cached by seed."""
+    return rooms.make_room(seed, config=config or layout.SceneConfig())
 
 
 def _result(images, depth, K, poses, times):
@@ -524,7 +583,8 @@ def render_sequence(
 def render_views(
     seed: int, n_views: int, *, size=rigs.KITTI_HW, K=None, view_seed: int = 0, **opts
 ) -> dict:
-    """Render ``n_views`` independent random views of the street scene ``seed``.
+    """Render ``n_views`` independent random views of the street scene ``seed`` (of its room
+    with ``viewpoint="indoor"``, ``jaxcal.scenes.rooms``).
 
     Deterministic in ``(seed, view_seed, n_views, size, K, opts)``. Each view has its own
     position, heading, pitch, roll and camera height (``random_view_poses``), its own random
@@ -538,7 +598,8 @@ def render_views(
         raise ValueError(f"view_seed must be a non-negative integer, got {view_seed!r}")
     hw = _check_size(size)
     K = _intrinsics(K, hw)
-    scene = scene_of(seed, options.scene_config)
+    scene_maker = room_of if options.viewpoint == "indoor" else scene_of
+    scene = scene_maker(seed, options.scene_config)
     rng = np.random.default_rng(np.random.Philox(key=[int(seed), int(view_seed) + 1]))
     poses = random_view_poses(scene, n_views, rng, options)
     randomize = True if options.randomize is None else options.randomize
