@@ -67,7 +67,9 @@ def test_indoor_cameras_stand_clear_inside_and_look_across_the_room():
         assert np.all((centres[:, 2] >= z0 + margin) & (centres[:, 2] <= z1 - margin))
         assert np.all((-centres[:, 1] >= 0.9) & (-centres[:, 1] <= min(1.8, height - 0.3)))
         boxes = room.boxes[: room.n_boxes].astype(np.float64)
-        gap = np.maximum(boxes[None, :, :3] - centres[:, None], centres[:, None] - boxes[None, :, 3:])
+        gap = np.maximum(
+            boxes[None, :, :3] - centres[:, None], centres[:, None] - boxes[None, :, 3:]
+        )
         clearance = np.sqrt((np.maximum(gap, 0.0) ** 2).sum(-1)).min(1)
         assert np.all(clearance >= sequences.ROOM_FURNITURE_CLEARANCE_M)
         axes = poses[:, :3, 2]
@@ -75,11 +77,11 @@ def test_indoor_cameras_stand_clear_inside_and_look_across_the_room():
         assert np.all((pitch >= -0.35 - 1e-9) & (pitch <= 0.26 + 1e-9))
         # The optical axis, level, meets a wall at least 1.8 m away (a hand-derived ray-box
         # distance, not the sampler's helper).
-        for centre, axis in zip(centres, axes):
+        for centre, axis in zip(centres, axes, strict=True):
             d = axis[[0, 2]] / np.linalg.norm(axis[[0, 2]])
             t = [
                 ((hi if di > 0 else lo) - c) / di
-                for c, di, lo, hi in zip(centre[[0, 2]], d, (x0, z0), (x1, z1))
+                for c, di, lo, hi in zip(centre[[0, 2]], d, (x0, z0), (x1, z1), strict=True)
                 if abs(di) > 1e-9
             ]
             assert min(t) >= sequences.ROOM_VIEW_DEPTH_M - 1e-6

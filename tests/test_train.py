@@ -439,6 +439,26 @@ def test_hand_held_scenes_follow_the_limited_driving_views(tmp_path, monkeypatch
         dataclasses.replace(config, handheld_scenes=-1).validate()
 
 
+def test_indoor_scenes_follow_the_hand_held_views(tmp_path, monkeypatch):
+    """--indoor-scenes N: one indoor view (inside the room of each of the first N training
+    seeds) after the driving and hand-held views, from a pool of its own."""
+    monkeypatch.setenv("JAXCAL_CACHE", str(tmp_path))
+    argv = ["--preset", "cpu", "--scenes", "2000", "--source-records", "1500"]
+    args = train.parse_args([*argv, "--handheld-scenes", "300", "--indoor-scenes", "200"])
+    config = train.resolve_config(args, tmp_path)
+    assert config_from_dict(json.loads(json.dumps(config.to_json_dict()))) == config
+    source = train.make_data_source(config, "train")
+    assert len(source) == 2000 and train.num_train_sources(config, source) == 2000
+    drive, handheld, indoor = source._sources
+    assert indoor.render_options == {"viewpoint": "indoor"} and indoor.K == drive.K
+    assert [indoor.scene_and_view(k) for k in (0, 199)] == [(1000, 0), (1199, 0)]
+    assert len({part.pool_dir() for part in (drive, handheld, indoor)}) == 3
+    alone = train.resolve_config(train.parse_args([*argv, "--indoor-scenes", "200"]), tmp_path)
+    assert len(train.make_data_source(alone, "train")) == 1500 + 200
+    with pytest.raises(ValueError, match="indoor_scenes must be >= 0"):
+        dataclasses.replace(config, indoor_scenes=-1).validate()
+
+
 def test_sources_kept_in_memory_train_the_same_network(tmp_path):
     plain = _run(tmp_path / "plain")
     cached = _run(tmp_path / "cached", config=dataclasses.replace(CONFIG, cache_sources=True))

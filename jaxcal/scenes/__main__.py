@@ -80,7 +80,8 @@ def _parser() -> argparse.ArgumentParser:
         "--viewpoint",
         choices=sequences.VIEWPOINTS,
         default="drive",
-        help="where the cameras stand and look (drive: a dash camera; handheld: a photograph)",
+        help="where the cameras stand and look (drive: a dash camera; handheld: a photograph; "
+        "indoor: a photograph inside a furnished room)",
     )
     sheet.add_argument("--example", type=pathlib.Path, help="also save one view at full size")
     sheet.add_argument("--example-seed", type=int, help="the example's scene (default: the first)")

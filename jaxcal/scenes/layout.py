@@ -853,9 +853,9 @@ def scene_from_primitives(
             CENTRE_DASHED_WHITE,
         )
     builder = _Builder(np.random.default_rng(0))
-    for box, mat in zip(boxes, box_material):
+    for box, mat in zip(boxes, box_material, strict=True):
         builder.box(box[:3], box[3:], mat)
-    for ellipsoid, mat in zip(ellipsoids, ellipsoid_material):
+    for ellipsoid, mat in zip(ellipsoids, ellipsoid_material, strict=True):
         builder.ellipsoid(ellipsoid[:3], ellipsoid[3:], mat)
     return scene_from_builder(
         builder,

@@ -244,14 +244,25 @@ def _board(rng, room: _Room, wall: _Wall, a0: float, width: float, depth: float 
                 if (i + j) % 2 == 0:
                     a = a0 + square * (0.5 + i)
                     hh = bottom + square * (0.5 + j)
-                    wall.slab(room, a, a + square, n, n + 0.002, hh, hh + square, black, shadow=False)
+                    wall.slab(
+                        room, a, a + square, n, n + 0.002, hh, hh + square, black, shadow=False
+                    )
         return
     board_h = min(width * rng.uniform(0.5, 1.2), room_h - 0.06)
     bottom = rng.uniform(low + 0.03, low + room_h - 0.03 - board_h)
     if kind == "whiteboard":
         plate = material(PLAIN, _jitter(rng, (0.88, 0.88, 0.86), 0.03))
         frame = material(METAL, (0.5, 0.5, 0.52))
-        wall.slab(room, a0 - 0.03, a0 + width + 0.03, depth, n, bottom - 0.03, bottom + board_h + 0.03, frame)
+        wall.slab(
+            room,
+            a0 - 0.03,
+            a0 + width + 0.03,
+            depth,
+            n,
+            bottom - 0.03,
+            bottom + board_h + 0.03,
+            frame,
+        )
         wall.slab(room, a0, a0 + width, n, n + 0.005, bottom, bottom + board_h, plate, shadow=False)
         return
     colour = _pick(rng, np.concatenate([SIGN_COLOURS, FABRIC_COLOURS]))
@@ -287,7 +298,16 @@ def _bookcase(rng, room: _Room, wall: _Wall, a0: float, width: float):
             book_h = gap_h * rng.uniform(0.6, 0.92)
             book = material(PLAIN, _pick(rng, BOOK_COLOURS))
             w = min(w, a0 + width - side - a)
-            wall.slab(room, a, a + w, 0.01, depth * rng.uniform(0.7, 0.95), hh + side, hh + side + book_h, book)
+            wall.slab(
+                room,
+                a,
+                a + w,
+                0.01,
+                depth * rng.uniform(0.7, 0.95),
+                hh + side,
+                hh + side + book_h,
+                book,
+            )
             a += w
 
 
@@ -297,7 +317,17 @@ def _cabinet(rng, room: _Room, wall: _Wall, a0: float, width: float):
     top = rng.choice([rng.uniform(0.7, 0.95), rng.uniform(1.8, min(2.3, room.height - 0.1))])
     colour = _pick(rng, np.concatenate([WOOD_COLOURS, TRIM_COLOURS[:1], WALL_COLOURS[:3]]))
     column = width / max(1, round(width / rng.uniform(0.4, 0.6))) * 2.0
-    params = (top / rng.choice([1.0, 2.0, 3.0]), column, 0.0, 0.0, top + 1.0, wall.face, STYLE_PANELS, 0.5, 0.5)
+    params = (
+        top / rng.choice([1.0, 2.0, 3.0]),
+        column,
+        0.0,
+        0.0,
+        top + 1.0,
+        wall.face,
+        STYLE_PANELS,
+        0.5,
+        0.5,
+    )
     mat = material(FACADE, colour, colour * 0.5, params, room.seed())
     wall.slab(room, a0, a0 + width, 0.0, depth, 0.0, top, mat)
     if top < 1.2 and rng.random() < 0.6:  # a worktop
@@ -315,13 +345,19 @@ def _table(rng, room: _Room, centre, size, height):
     for ex in (-1, 1):
         for ez in (-1, 1):
             lx, lz = cx + ex * (sx / 2 - 0.06), cz + ez * (sz / 2 - 0.06)
-            room.box((lx - leg / 2, height - 0.04, lz - leg / 2), (lx + leg / 2, 0.0, lz + leg / 2), wood)
+            room.box(
+                (lx - leg / 2, height - 0.04, lz - leg / 2), (lx + leg / 2, 0.0, lz + leg / 2), wood
+            )
     if rng.random() < 0.5:  # a monitor or a box of papers on it
         dark = material(DARK, _jitter(rng, (0.04, 0.04, 0.05), 0.2))
         w, d, h = rng.uniform(0.3, 0.6), rng.uniform(0.03, 0.3), rng.uniform(0.05, 0.4)
         w, d = min(w, 0.8 * sx), min(d, 0.8 * sz)
         ox, oz = rng.uniform(-0.5, 0.5) * (sx - w), rng.uniform(-0.5, 0.5) * (sz - d)
-        room.box((cx + ox - w / 2, height + h, cz + oz - d / 2), (cx + ox + w / 2, height, cz + oz + d / 2), dark)
+        room.box(
+            (cx + ox - w / 2, height + h, cz + oz - d / 2),
+            (cx + ox + w / 2, height, cz + oz + d / 2),
+            dark,
+        )
 
 
 def _chair(rng, room: _Room, centre, facing_x: bool):
@@ -421,10 +457,12 @@ def _middle(rng, room: _Room):
         sx, sz = min(rng.uniform(1.2, 3.0), w - 1.0), min(rng.uniform(1.0, 2.2), d - 1.0)
         cx = np.clip(cx, room.x0 + sx / 2 + 0.1, room.x1 - sx / 2 - 0.1)
         cz = np.clip(cz, room.z0 + sz / 2 + 0.1, room.z1 - sz / 2 - 0.1)
-        room.box((cx - sx / 2, 0.012, cz - sz / 2), (cx + sx / 2, 0.0, cz + sz / 2), rug, shadow=False)
+        room.box(
+            (cx - sx / 2, 0.012, cz - sz / 2), (cx + sx / 2, 0.0, cz + sz / 2), rug, shadow=False
+        )
 
 
-def make_room(seed: int, *, config: layout.SceneConfig = layout.SceneConfig()) -> layout.Scene:
+def make_room(seed: int, *, config: layout.SceneConfig | None = None) -> layout.Scene:
     """Generate the room of ``seed``: 3-10 by 3-12 m, 2.4-3.6 m high, furnished along its walls
     (bookcases, cupboards, sofas or beds, desks with chairs, windows, pictures, whiteboards and
     checkerboards) and in its middle (a table with chairs, or a rug). Deterministic; the
@@ -438,8 +476,10 @@ def make_room(seed: int, *, config: layout.SceneConfig = layout.SceneConfig()) -
     room = _Room(rng, builder, extents, rng.uniform(2.4, 3.6))
     walls = _shell(rng, room)
     wall_mats = builder.box_material[:4]
-    for wall, mat in zip(walls, wall_mats):
+    for wall, mat in zip(walls, wall_mats, strict=True):
         _furnish_wall(rng, room, wall, _door_gap(wall, mat))
     _middle(rng, room)
     inside = np.array([room.x0, room.z0, room.x1, room.z1, room.height], np.float32)
-    return layout.scene_from_builder(builder, int(seed), config, room=inside)
+    return layout.scene_from_builder(
+        builder, int(seed), config or layout.SceneConfig(), room=inside
+    )

@@ -474,7 +474,7 @@ def _room_pose(scene: layout.Scene, rng: np.random.Generator, fixed_height: floa
     x, z = centre[0], centre[2]
     headings = rng.uniform(-math.pi, math.pi, 32)
     depths = [_distance_to_wall(x, z, a, scene.room) for a in headings]
-    deep = [a for a, depth in zip(headings, depths) if depth >= ROOM_VIEW_DEPTH_M]
+    deep = [a for a, depth in zip(headings, depths, strict=True) if depth >= ROOM_VIEW_DEPTH_M]
     heading = deep[0] if deep else headings[int(np.argmax(depths))]
     pitch = np.clip(rng.normal(math.radians(-3.0), math.radians(7.0)), -0.35, 0.26)
     roll = np.clip(rng.normal(0.0, math.radians(2.5)), -0.1, 0.1)
