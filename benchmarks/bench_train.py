@@ -84,6 +84,14 @@ spread 2.36-3.09); run again with ``--rounds 5``, 3.31 against 3.06 img/s, **0.9
 0.87x PyTorch's 3.49, training 1.03x and 1.04x. In a run that shared the cores with other work:
 +12 % at 128x384 and +14 % at 320x960. So Winograd's algorithm gains about a tenth on inference
 in four runs of five and leaves it just under PyTorch's; the >= 1.0x target is still not met.
+Kernels transformed once, as the predictor does at load (``jaxcal.models.
+prepare_for_inference``; ``jaxcal`` now, against ``jaxcal-unprepared``, which transforms them in
+every call and keeps Winograd's algorithm to 128-256 channels; ``--sizes 128x384 320x960
+--rounds 3 --steps 2 --variants jaxcal jaxcal-unprepared``, idle cores): inference at 128x384
+27.5 against 23.3 img/s, **1.13x** against 0.96x PyTorch's 24.4; at 320x960 3.90 against 3.40,
+**1.18x** against 1.02x PyTorch's 3.32 (spreads 3.36-3.94 and 3.35-3.43). The 512-channel layers
+now gain too. The >= 1.0x target is met for inference; training 0.90x at 128x384 and 1.01x at
+320x960 (the training step differentiates, so it runs XLA's convolution either way).
 The ``jaxcal-onednn`` variant changes nothing on this jaxlib: its compiled programs hold the
 same Eigen convolutions and no oneDNN call (XLA was built without oneDNN).
 """
@@ -146,34 +154,49 @@ def _jaxcal_options(**extra) -> dict:
 
 
 # jaxcal variants: (compute dtype, XLA compiler options of the jitted programs, whether the
-# convolutions' inputs pass jaxcal's fusion barrier when differentiated, whether the 128-256
-# channel convolutions evaluate through Winograd's algorithm, jaxcal.winograd).
+# convolutions' inputs pass jaxcal's fusion barrier when differentiated, how the inference
+# program's convolutions run: "prepared" through Winograd's algorithm where it applies, the
+# kernels transformed once beforehand as the Predictor does at load (jaxcal.winograd,
+# jaxcal.models.prepare_for_inference), "per-call" transformed in the program, "off" XLA's).
 JAX_VARIANTS = {
     # jaxcal as it trains: YNNPACK keeps the reductions, the convolutions go to Eigen, the
     # concurrency scheduler (jaxcal.compilation), the fusion barrier on.
-    "jaxcal": ("float32", compilation.compiler_options(), True, True),
-    "jaxcal-bf16": ("bfloat16", compilation.compiler_options(), True, True),
+    "jaxcal": ("float32", compilation.compiler_options(), True, "prepared"),
+    "jaxcal-bf16": ("bfloat16", compilation.compiler_options(), True, "prepared"),
     # jaxcal's compiler options without the fusion barrier.
-    "jaxcal-no-barrier": ("float32", compilation.compiler_options(), False, True),
+    "jaxcal-no-barrier": ("float32", compilation.compiler_options(), False, "prepared"),
     # XLA's defaults: YNNPACK takes the convolutions too (its weight gradient is the slow case).
-    "jaxcal-xla-default": ("float32", None, False, True),
+    "jaxcal-xla-default": ("float32", None, False, "prepared"),
     # YNNPACK off: Eigen convolutions, XLA's own reductions (slow over the batch axes).
-    "jaxcal-ynn-off": ("float32", {"xla_cpu_experimental_ynn_fusion_type": ""}, False, True),
+    "jaxcal-ynn-off": ("float32", {"xla_cpu_experimental_ynn_fusion_type": ""}, False, "prepared"),
     # jaxcal before the concurrency scheduler joined its options (the figures above that name
     # ``jaxcal`` were measured so).
     "jaxcal-default-scheduler": (
         "float32",
         _jaxcal_options(xla_cpu_scheduler_type="CPU_SCHEDULER_TYPE_DEFAULT"),
         True,
-        True,
+        "prepared",
     ),
     # as jaxcal, with one more XLA lever each: 512-bit vectors in XLA's own loops, fast math,
     # the convolutions through oneDNN.
-    "jaxcal-vec512": ("float32", _jaxcal_options(xla_cpu_prefer_vector_width=512), True, True),
-    "jaxcal-fast-math": ("float32", _jaxcal_options(xla_cpu_enable_fast_math=True), True, True),
-    "jaxcal-onednn": ("float32", _jaxcal_options(xla_cpu_use_onednn=True), True, True),
+    "jaxcal-vec512": (
+        "float32",
+        _jaxcal_options(xla_cpu_prefer_vector_width=512),
+        True,
+        "prepared",
+    ),
+    "jaxcal-fast-math": (
+        "float32",
+        _jaxcal_options(xla_cpu_enable_fast_math=True),
+        True,
+        "prepared",
+    ),
+    "jaxcal-onednn": ("float32", _jaxcal_options(xla_cpu_use_onednn=True), True, "prepared"),
     # as jaxcal, every convolution through XLA's own (jaxcal.winograd off).
-    "jaxcal-no-winograd": ("float32", compilation.compiler_options(), True, False),
+    "jaxcal-no-winograd": ("float32", compilation.compiler_options(), True, "off"),
+    # as jaxcal, the kernels Winograd's algorithm evaluates transformed at every call, and in
+    # its first range only (128-256 channels, MIN_BLOCKS), as before prepare_for_inference.
+    "jaxcal-unprepared": ("float32", compilation.compiler_options(), True, "per-call"),
 }
 # The figures above name jaxcal plus the concurrency scheduler so; it is in jaxcal's options now.
 JAX_VARIANTS["jaxcal-concurrent"] = JAX_VARIANTS["jaxcal"]
@@ -183,7 +206,7 @@ def winograd_convolutions(enabled: bool):
     """While tracing: jaxcal's Winograd convolutions as they are, or XLA's for all of them."""
     if enabled:
         return contextlib.nullcontext()
-    return unittest.mock.patch.object(winograd, "applies", lambda *args: False)
+    return unittest.mock.patch.object(winograd, "applies", lambda *args, **kwargs: False)
 
 
 def fusion_barrier(enabled: bool):
@@ -193,10 +216,12 @@ def fusion_barrier(enabled: bool):
     return unittest.mock.patch.object(compilation, "weight_gradient_input", lambda x: x)
 
 
-def jax_programs(hw, batch, compute_dtype, compiler_options=None, barrier=True, fast_conv=True):
+def jax_programs(hw, batch, compute_dtype, compiler_options=None, barrier=True, conv="prepared"):
     """``(train_step(state, images, labels) -> state, infer(state, images) -> outputs,
-    initial state)``, jitted with ``compiler_options``, with or without the fusion barrier and
-    the Winograd convolutions (``fast_conv``)."""
+    initial state)``, jitted with ``compiler_options``, with or without the fusion barrier, the
+    inference convolutions as ``conv`` says (see JAX_VARIANTS). With prepared kernels, ``infer``
+    transforms them from the state it first sees, once, outside its compiled program."""
+    fast_conv = conv != "off"
     model = models.create_model("deepsup", compute_dtype=compute_dtype, rngs=nnx.Rngs(0))
     graphdef, model_state = checkpoints.split_model(model)
     tx = optax.adam(1e-3)
@@ -221,10 +246,31 @@ def jax_programs(hw, batch, compute_dtype, compiler_options=None, barrier=True, 
         with winograd_convolutions(fast_conv):
             return nnx.merge(graphdef, params, batch_stats)(images, train=False)
 
+    def prepare(state):
+        params, batch_stats, _ = state
+        net = models.prepare_for_inference(nnx.merge(graphdef, params, batch_stats))
+        return nnx.split(net, nnx.Param, nnx.BatchStat, models.TransformedKernel)
+
     state = (model_state["params"], model_state["batch_stats"], tx.init(model_state["params"]))
+    prepared_graphdef = prepare(state)[0]
+
+    def infer_prepared(params, batch_stats, transformed, images):
+        net = nnx.merge(prepared_graphdef, params, batch_stats, transformed)
+        return net(images, train=False)
+
+    compiled_prepared = jax.jit(infer_prepared, compiler_options=compiler_options)
+    kernels = []
+
+    def infer_with_prepared_kernels(state, images):
+        if not kernels:  # once, as a Predictor does at load
+            kernels.append(prepare(state)[1:])
+        return compiled_prepared(*kernels[0], images)
+
     return (
         jax.jit(train_step, donate_argnums=0, compiler_options=compiler_options),
-        jax.jit(infer, compiler_options=compiler_options),
+        infer_with_prepared_kernels
+        if conv == "prepared"
+        else jax.jit(infer, compiler_options=compiler_options),
         state,
     )
 
@@ -395,8 +441,8 @@ def measure(contenders: dict, batch: int, rounds: int, steps: int) -> dict:
 
 
 def jax_contenders(name, hw, batch, images, labels):
-    compute_dtype, options, barrier, fast_conv = JAX_VARIANTS[name]
-    train_step, infer, state = jax_programs(hw, batch, compute_dtype, options, barrier, fast_conv)
+    compute_dtype, options, barrier, conv = JAX_VARIANTS[name]
+    train_step, infer, state = jax_programs(hw, batch, compute_dtype, options, barrier, conv)
     holder = [state]
 
     def train():

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from jaxcal import compilation, resolution
+from jaxcal import compilation, models, resolution
 from jaxcal.camera import PARAMETER_NAMES, Camera, aspect_crop_box, mirrored_cx
 
 DEFAULT_CHECKPOINT = pathlib.Path(__file__).resolve().parent / "assets" / "model.safetensors"
@@ -175,7 +175,8 @@ class Predictor:
         # Checkpoints from before the option blurred nothing.
         self.input_blur = float(config.get("input_blur", 0.0))
         self.trained_focal_range = trained_focal_range(config)
-        self._graphdef, self._state = nnx.split(model)
+        # Kernels that Winograd's algorithm evaluates are transformed once here, not per call.
+        self._graphdef, self._state = nnx.split(models.prepare_for_inference(model))
         self.traces = 0
         self._predict = compilation.jit(self._traced_predict)
 

@@ -127,16 +127,23 @@ class Conv(nnx.Conv):
     (on CPU, XLA would otherwise recompute the input's BatchNorm and ReLU inside a slow
     transpose for the weight gradient). A padded 3x3 stride-1 convolution of 128-256 channels
     in float32 on CPU, on a large enough image, evaluates through Winograd's algorithm
-    (:mod:`jaxcal.winograd`; XLA's own convolution where it is differentiated)."""
+    (:mod:`jaxcal.winograd`; XLA's own convolution where it is differentiated); after
+    :func:`prepare_for_inference`, with its kernel transformed once, and from 128 to 512
+    channels."""
 
     def __call__(self, inputs: jax.Array) -> jax.Array:
         inputs = compilation.weight_gradient_input(inputs)
+        transformed = getattr(self, "transformed_kernel", None)
+        if transformed is not None and self._winograd(inputs, prepared=True):
+            return winograd.conv3x3_prepared(inputs, self.kernel[...], transformed[...])
         if self._winograd(inputs):
             return winograd.conv3x3(inputs, self.kernel[...])
         return super().__call__(inputs)
 
-    def _winograd(self, inputs: jax.Array) -> bool:
-        plain = (
+    def winograd_shaped(self) -> bool:
+        """A padded 3x3 stride-1 convolution without bias or mask (what Winograd's F(2x2, 3x3)
+        computes)."""
+        return (
             self.kernel_size == (3, 3)
             and tuple(np.broadcast_to(self.strides, 2)) == (1, 1)
             and self.padding == ((1, 1), (1, 1))
@@ -146,17 +153,44 @@ class Conv(nnx.Conv):
             and not self.use_bias
             and self.mask is None
         )
+
+    def _winograd(self, inputs: jax.Array, prepared: bool = False) -> bool:
         dtypes = {inputs.dtype, self.kernel[...].dtype, jnp.dtype(self.dtype or inputs.dtype)}
         return (
-            plain
+            self.winograd_shaped()
             and len(dtypes) == 1
             and winograd.applies(
                 self.in_features,
                 self.out_features,
                 inputs.dtype,
                 winograd.output_blocks(inputs.shape),
+                prepared=prepared,
             )
         )
+
+
+class TransformedKernel(nnx.Variable):
+    """A convolution kernel's Winograd transform (``jaxcal.winograd.transformed_kernel``), made
+    once for inference by :func:`prepare_for_inference`; not a parameter, never trained."""
+
+
+def prepare_for_inference(model: nnx.Module) -> nnx.Module:
+    """Transform, once, the kernels of ``model``'s convolutions that Winograd's algorithm may
+    evaluate (:data:`jaxcal.winograd.PREPARED_FEATURES`), so that no call remakes them; returns
+    ``model``, changed in place. Call it on final weights (an inference network: the
+    ``Predictor`` does at load): evaluated, a convolution uses the kernel transformed here, even
+    if ``kernel`` changed since; differentiated, it uses ``kernel`` alone."""
+    low, high = winograd.PREPARED_FEATURES
+    for _, module in nnx.iter_modules(model):
+        if (
+            isinstance(module, Conv)
+            and module.winograd_shaped()
+            and low <= module.in_features <= high
+            and low <= module.out_features <= high
+        ):
+            kernel = module.kernel[...]
+            module.transformed_kernel = TransformedKernel(winograd.transformed_kernel(kernel))
+    return model
 
 
 def _conv(in_features, out_features, kernel, *, strides=1, init=_he_fan_out, dtype, rngs):

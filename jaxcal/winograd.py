@@ -17,8 +17,12 @@ at 320x960 against XLA's convolution for all, ahead of 256 alone (+8 and +11 %),
 +17 %) and of 64-256 (+12 and +15 %). On their own the 64-channel layers (large images, few
 channels) lost 3x, and the 512-channel layers lost too (their transformed kernels, 16 x 512 x
 512, are made at each call). :data:`MIN_FEATURES` and :data:`MAX_FEATURES` keep that choice.
-Against PyTorch (``benchmarks/bench_train.py``, variants ``jaxcal`` and ``jaxcal-no-winograd``):
-see its docstring.
+An inference network transforms its kernels once instead (``jaxcal.models.
+prepare_for_inference``, which ``jaxcal.inference.Predictor`` calls at load;
+:func:`conv3x3_prepared`), and then the layers of 128-512 channels gain
+(:data:`PREPARED_FEATURES`, :data:`MIN_PREPARED_BLOCKS`). Against PyTorch
+(``benchmarks/bench_train.py``, variants ``jaxcal``, ``jaxcal-unprepared`` and
+``jaxcal-no-winograd``): see its docstring.
 
 Only the value changes, by float32 rounding (about 1e-6 of the output's scale): a convolution
 that is differentiated runs XLA's own convolution forward and backward (:func:`conv3x3`), so
@@ -39,6 +43,15 @@ MAX_FEATURES = 256
 # through it against 5.9 through XLA's convolution; the smallest layer measured faster had 300
 # blocks (256 channels at 20x60).
 MIN_BLOCKS = 256
+# With the kernels transformed once at load (conv3x3_prepared, models.prepare_for_inference),
+# what is left per call is the activations' transforms, and the 512-channel layers pay too.
+# Measured in the whole network (2-core x86, prepared against per-call kernels): ResNet-34 at
+# 128x384, batch 16, +17 % with 128-512 channels and no block limit (+5 % with 128-256, +13 %
+# with 64-512); at 320x960, batch 4, +15 % (+2 %, +9 %). The shipped width-16 network at 64x192
+# lost 9 % with its 128-channel layer 4 through it at a batch of 32 (96 blocks): hence the limit,
+# under the smallest layer measured faster (512 channels at 192 blocks, 1.5x a direct one).
+PREPARED_FEATURES = (128, 512)
+MIN_PREPARED_BLOCKS = 128
 
 # F(2x2, 3x3) in Lavin and Gray's notation: Y = A^T [(G g G^T) * (B^T d B)] A.
 _B_T = np.array([[1, 0, -1, 0], [0, 1, 1, 0], [0, -1, 1, 0], [0, 1, 0, -1]], np.float32)
@@ -60,12 +73,19 @@ def transformed_kernel(kernel: jax.Array) -> jax.Array:
     return u.reshape(16, *kernel.shape[2:])
 
 
-def winograd_conv3x3(x: jax.Array, kernel: jax.Array) -> jax.Array:
+def winograd_conv3x3(x: jax.Array, kernel: jax.Array, transformed=None) -> jax.Array:
     """The 3x3 convolution of ``x (N, H, W, C)`` with ``kernel (3, 3, C, K)``, stride 1, one
-    pixel of zero padding on every side (PyTorch's ``padding=1``): ``(N, H, W, K)``."""
+    pixel of zero padding on every side (PyTorch's ``padding=1``): ``(N, H, W, K)``.
+    ``transformed``: the kernel's :func:`transformed_kernel`, made once beforehand (else here)."""
     n, h, w, c = x.shape
     if kernel.shape[:3] != (3, 3, c):
         raise ValueError(f"kernel must be (3, 3, {c}, K) for input {x.shape}, got {kernel.shape}")
+    if transformed is None:
+        transformed = transformed_kernel(kernel)
+    elif transformed.shape != (16, *kernel.shape[2:]):
+        raise ValueError(
+            f"transformed kernel must be (16, {c}, {kernel.shape[3]}), got {transformed.shape}"
+        )
     tiles_h, tiles_w = -(-h // 2), -(-w // 2)  # the output blocks' grid
     # One pixel of padding in front, and behind enough for whole 4x4 tiles at stride 2.
     padded = jnp.pad(x, ((0, 0), (1, 2 * tiles_h + 1 - h), (1, 2 * tiles_w + 1 - w), (0, 0)))
@@ -76,7 +96,7 @@ def winograd_conv3x3(x: jax.Array, kernel: jax.Array) -> jax.Array:
         columns = [row[:, :, j : j + 2 * tiles_w : 2] for j in range(4)]
         values += _combine(_B_T, columns)
     v = jnp.stack(values).reshape(16, n * tiles_h * tiles_w, c)
-    m = lax.dot_general(v, transformed_kernel(kernel), (((2,), (1,)), ((0,), (0,))))
+    m = lax.dot_general(v, transformed, (((2,), (1,)), ((0,), (0,))))
     m = m.reshape(4, 4, n, tiles_h, tiles_w, -1)
     # A^T M A: rows, then columns; then the 2x2 blocks interleaved back into the image.
     out_rows = _combine(_A_T, [m[a] for a in range(4)])
@@ -105,20 +125,44 @@ def _conv3x3_backward(residuals, cotangent):
 conv3x3.defvjp(lambda x, kernel: (_direct(x, kernel), (x, kernel)), _conv3x3_backward)
 
 
+@jax.custom_vjp
+def conv3x3_prepared(x: jax.Array, kernel: jax.Array, transformed: jax.Array) -> jax.Array:
+    """:func:`conv3x3` with the kernel's :func:`transformed_kernel` made beforehand (an
+    inference network's, once at load: ``jaxcal.models.prepare_for_inference``). Differentiated,
+    it is XLA's convolution of ``kernel`` and ignores ``transformed``."""
+    return winograd_conv3x3(x, kernel, transformed)
+
+
+def _prepared_backward(residuals, cotangent):
+    x, kernel, transformed = residuals
+    return (*_conv3x3_backward((x, kernel), cotangent), jnp.zeros_like(transformed))
+
+
+conv3x3_prepared.defvjp(
+    lambda x, kernel, transformed: (_direct(x, kernel), (x, kernel, transformed)),
+    _prepared_backward,
+)
+
+
 def output_blocks(shape) -> int:
     """The 2x2 output blocks of a padded 3x3 stride-1 convolution of an NHWC ``shape``."""
     n, h, w = shape[:3]
     return n * -(-h // 2) * -(-w // 2)
 
 
-def applies(in_features: int, out_features: int, dtype, blocks: int) -> bool:
+def applies(
+    in_features: int, out_features: int, dtype, blocks: int, prepared: bool = False
+) -> bool:
     """Whether a 3x3 stride-1 convolution of these features, compute dtype and output blocks
     (:func:`output_blocks`) goes through :func:`conv3x3`: float32 on the CPU backend, both
-    feature counts in the measured range, at least :data:`MIN_BLOCKS` blocks."""
+    feature counts in the measured range, at least :data:`MIN_BLOCKS` blocks. With its kernel
+    transformed beforehand (``prepared``), the range and the block limit are
+    :data:`PREPARED_FEATURES` and :data:`MIN_PREPARED_BLOCKS`."""
+    low, high = PREPARED_FEATURES if prepared else (MIN_FEATURES, MAX_FEATURES)
     return (
         jax.default_backend() == "cpu"
         and jnp.dtype(dtype) == jnp.float32
-        and MIN_FEATURES <= in_features <= MAX_FEATURES
-        and MIN_FEATURES <= out_features <= MAX_FEATURES
-        and blocks >= MIN_BLOCKS
+        and low <= in_features <= high
+        and low <= out_features <= high
+        and blocks >= (MIN_PREPARED_BLOCKS if prepared else MIN_BLOCKS)
     )

@@ -96,7 +96,69 @@ def test_the_network_predicts_the_same_through_either_convolution(monkeypatch):
     model = models.create_model("deepsup", width=32, stage_sizes=(1, 1, 1, 1), rngs=nnx.Rngs(0))
     images = jax.random.uniform(jax.random.key(1), (2, 32, 96, 3))
     ours = jax.jit(lambda im: model(im, train=False))(images)
-    with unittest.mock.patch.object(winograd, "applies", lambda *args: False):
+    with unittest.mock.patch.object(winograd, "applies", lambda *args, **kwargs: False):
         xla = jax.jit(lambda im: model(im, train=False))(images)
     for name in models.PARAMETER_NAMES:
         np.testing.assert_allclose(np.asarray(ours[name]), np.asarray(xla[name]), atol=1e-5)
+
+
+def test_a_kernel_transformed_beforehand_gives_the_same_convolution():
+    rng = np.random.default_rng(5)
+    x = rng.normal(size=(2, 5, 7, 6)).astype(np.float32)
+    kernel = rng.normal(size=(3, 3, 6, 4)).astype(np.float32)
+    transformed = winograd.transformed_kernel(kernel)
+    got = np.asarray(jax.jit(winograd.conv3x3_prepared)(x, kernel, transformed))
+    expected = _direct_numpy(x, kernel)
+    np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5 * np.abs(expected).max())
+    with pytest.raises(ValueError, match=r"transformed kernel must be \(16, 6, 4\)"):
+        winograd.winograd_conv3x3(x, kernel, transformed[:, :5])
+    # Differentiated: lax's gradients of the kernel, nothing for its transform.
+    probe = rng.normal(size=(2, 5, 7, 4)).astype(np.float32)
+    grads = jax.grad(lambda *a: jnp.sum(winograd.conv3x3_prepared(*a) * probe), (0, 1, 2))
+    xla = jax.grad(lambda x, k: jnp.sum(winograd._direct(x, k) * probe), (0, 1))(x, kernel)
+    ours = grads(x, kernel, transformed)
+    for a, b in zip(ours[:2], xla, strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    assert not np.any(np.asarray(ours[2]))
+
+
+def test_a_prepared_network_predicts_the_same_and_keeps_its_parameters(monkeypatch):
+    """prepare_for_inference transforms the eligible kernels once (layers of 128-512 channels
+    here), the prepared network runs them through Winograd's algorithm and predicts what the
+    plain one does, and its parameters are untouched."""
+    monkeypatch.setattr(winograd, "MIN_PREPARED_BLOCKS", 1)  # a small input: every block counts
+    model = models.create_model("deepsup", width=64, stage_sizes=(1, 1, 1, 1), rngs=nnx.Rngs(0))
+    images = jax.random.uniform(jax.random.key(1), (2, 64, 128, 3))
+    before = nnx.state(model, nnx.Param)
+
+    def predictor():  # a new function each time: jit caches its traces by the function
+        return lambda im: model(im, train=False)
+
+    plain = jax.jit(predictor())(images)
+    plain_convolutions = _convolutions_in(predictor(), images)
+    models.prepare_for_inference(model)
+    prepared = [
+        module
+        for _, module in nnx.iter_modules(model)
+        if getattr(module, "transformed_kernel", None) is not None
+    ]
+    low, high = winograd.PREPARED_FEATURES
+    assert prepared and all(
+        low <= m.in_features <= high and low <= m.out_features <= high for m in prepared
+    )
+    for module in prepared:
+        np.testing.assert_allclose(
+            np.asarray(module.transformed_kernel[...]),
+            np.einsum("ai,ijck,bj->abck", winograd._G, module.kernel[...], winograd._G).reshape(
+                16, module.in_features, module.out_features
+            ),
+            rtol=1e-5,
+            atol=1e-6,
+        )
+    ours = jax.jit(predictor())(images)
+    # Every prepared kernel's convolution left the program; those of 128-256 channels that the
+    # plain network already ran through Winograd's algorithm (none at so few blocks) among them.
+    assert _convolutions_in(predictor(), images) == plain_convolutions - len(prepared)
+    for name in models.PARAMETER_NAMES:
+        np.testing.assert_allclose(np.asarray(ours[name]), np.asarray(plain[name]), atol=1e-5)
+    jax.tree.map(np.testing.assert_array_equal, nnx.state(model, nnx.Param), before)
