@@ -192,7 +192,7 @@ def material(kind, rgb, rgb2=(0.0, 0.0, 0.0), params=(), seed=0.0) -> np.ndarray
     return row
 
 
-class _Builder:
+class Builder:
     """Collects primitives while a scene is generated."""
 
     def __init__(self, rng: np.random.Generator):
@@ -215,7 +215,7 @@ class _Builder:
         self.ellipsoid_material.append(mat)
 
 
-def _xyz(x, height_m, z):
+def xyz(x, height_m, z):
     """World point from ground coordinates and a height above the road (Y points down)."""
     return np.array([x, -height_m, z], np.float32)
 
@@ -281,7 +281,7 @@ class _Side:
         return self.origin + self.along * a + self.inward * n
 
 
-def _facade_material(rng, builder: _Builder, face: int, urban_row: bool, floors: int):
+def _facade_material(rng, builder: Builder, face: int, urban_row: bool, floors: int):
     palette = int(rng.integers(len(FACADE_COLOURS)))
     colour = FACADE_COLOURS[palette] * rng.uniform(0.8, 1.15, 3)
     trim = TRIM_COLOURS[rng.integers(len(TRIM_COLOURS))]
@@ -311,7 +311,7 @@ def _facade_material(rng, builder: _Builder, face: int, urban_row: bool, floors:
     )
 
 
-def _building_row(rng, builder: _Builder, side: _Side, start: float, end: float, urban_row: bool):
+def _building_row(rng, builder: Builder, side: _Side, start: float, end: float, urban_row: bool):
     """Fill ``[start, end]`` of a side with buildings; returns ``(a0, a1, depth from curb)``."""
     cursor, claims = start, []
     sidewalk = 2.5 if urban_row else 1.8
@@ -341,7 +341,7 @@ def _building_row(rng, builder: _Builder, side: _Side, start: float, end: float,
         height = body_h + (rng.uniform(0.3, 1.5) if urban_row else rng.uniform(0.2, 0.6))
         p0 = side.point(cursor, setback)
         p1 = side.point(cursor + width, setback + depth)
-        builder.box(_xyz(p0[0], height, p0[1]), _xyz(p1[0], 0.0, p1[1]), mat)
+        builder.box(xyz(p0[0], height, p0[1]), xyz(p1[0], 0.0, p1[1]), mat)
         if rng.random() < (0.25 if urban_row else 0.35):  # a set-back top storey or attic
             inset = rng.uniform(1.0, 2.5)
             if width > 2 * inset + 3 and depth > 2 * inset + 2:
@@ -350,12 +350,12 @@ def _building_row(rng, builder: _Builder, side: _Side, start: float, end: float,
                 q1 = side.point(cursor + width - inset, setback + depth - inset)
                 roof_mat = mat.copy()
                 roof_mat[M_SEED] = builder.seed()
-                builder.box(_xyz(q0[0], top, q0[1]), _xyz(q1[0], height, q1[1]), roof_mat)
+                builder.box(xyz(q0[0], top, q0[1]), xyz(q1[0], height, q1[1]), roof_mat)
         if urban_row and rng.random() < 0.3:  # a cornice slab
             c0 = side.point(cursor - 0.2, setback - 0.35)
             c1 = side.point(cursor + width + 0.2, setback + 0.3)
             trim = material(PLAIN, mat[M_RGB2] * 0.9 + 0.05, params=(0.0,), seed=builder.seed())
-            builder.box(_xyz(c0[0], height + 0.35, c0[1]), _xyz(c1[0], height, c1[1]), trim)
+            builder.box(xyz(c0[0], height + 0.35, c0[1]), xyz(c1[0], height, c1[1]), trim)
         if not urban_row:
             _front_yard(rng, builder, side, cursor, width, setback, sidewalk)
         claims.append((cursor, cursor + width, setback + depth))
@@ -368,7 +368,7 @@ def _floor_weights() -> np.ndarray:
     return w / w.sum()
 
 
-def _front_yard(rng, builder: _Builder, side: _Side, a0: float, width: float, setback, sidewalk):
+def _front_yard(rng, builder: Builder, side: _Side, a0: float, width: float, setback, sidewalk):
     """Hedge or fence on the property line with a driveway gap; sometimes a yard tree."""
     line = sidewalk + 0.4
     kind = rng.choice(["hedge", "fence", "none"], p=[0.4, 0.35, 0.25])
@@ -388,7 +388,7 @@ def _front_yard(rng, builder: _Builder, side: _Side, a0: float, width: float, se
             mat[M_SEED] = builder.seed()
         p0 = side.point(s0, line)
         p1 = side.point(s1, line + thick)
-        builder.box(_xyz(p0[0], height, p0[1]), _xyz(p1[0], 0.0, p1[1]), mat)
+        builder.box(xyz(p0[0], height, p0[1]), xyz(p1[0], 0.0, p1[1]), mat)
     if rng.random() < 0.5 and setback - line > 3.0:
         spot = side.point(
             a0 + rng.uniform(0.1, 0.9) * width, line + rng.uniform(1.5, setback - line - 1.0)
@@ -399,21 +399,21 @@ def _front_yard(rng, builder: _Builder, side: _Side, a0: float, width: float, se
 # ---- street furniture --------------------------------------------------------------------------
 
 
-def _tree(rng, builder: _Builder, spot, scale=1.0):
+def _tree(rng, builder: Builder, spot, scale=1.0):
     trunk_h = rng.uniform(2.3, 3.6) * scale
     trunk_w = rng.uniform(0.2, 0.36) * scale
     radius = rng.uniform(1.3, 2.4) * scale
     bark = np.array([0.16, 0.11, 0.07]) * rng.uniform(0.7, 1.3)
     builder.box(
-        _xyz(spot[0] - trunk_w / 2, trunk_h + radius * 0.5, spot[1] - trunk_w / 2),
-        _xyz(spot[0] + trunk_w / 2, 0.0, spot[1] + trunk_w / 2),
+        xyz(spot[0] - trunk_w / 2, trunk_h + radius * 0.5, spot[1] - trunk_w / 2),
+        xyz(spot[0] + trunk_w / 2, 0.0, spot[1] + trunk_w / 2),
         material(TRUNK, bark, seed=builder.seed()),
     )
     leaf = np.array([0.07, 0.16, 0.04]) * rng.uniform(0.6, 1.4, 3)
     if rng.random() < 0.12:  # autumn
         leaf = np.array([0.36, 0.2, 0.04]) * rng.uniform(0.7, 1.2, 3)
     radii = np.array([radius, radius * rng.uniform(0.85, 1.3), radius * rng.uniform(0.85, 1.15)])
-    centre = _xyz(spot[0], trunk_h + radii[1] * 0.85, spot[1])
+    centre = xyz(spot[0], trunk_h + radii[1] * 0.85, spot[1])
     mat = material(FOLIAGE, leaf, leaf * 0.4, seed=builder.seed())
     builder.ellipsoid(centre, radii.astype(np.float32), mat)
     # Two smaller lobes break the ball into a clumpy crown.
@@ -425,30 +425,30 @@ def _tree(rng, builder: _Builder, spot, scale=1.0):
         builder.ellipsoid(centre + shift.astype(np.float32), lobe.astype(np.float32), mat)
 
 
-def _lamp(rng, builder: _Builder, side: _Side, a: float, height: float):
+def _lamp(rng, builder: Builder, side: _Side, a: float, height: float):
     base = side.point(a, 0.55)
     metal = np.array([0.22, 0.23, 0.24]) * rng.uniform(0.7, 1.4)
     mat = material(METAL, metal, seed=builder.seed())
     w = 0.09
-    builder.box(_xyz(base[0] - w, height, base[1] - w), _xyz(base[0] + w, 0.0, base[1] + w), mat)
+    builder.box(xyz(base[0] - w, height, base[1] - w), xyz(base[0] + w, 0.0, base[1] + w), mat)
     tip = side.point(a, 0.55 - 1.8)
     arm_lo = np.minimum(base, tip) - 0.05
     arm_hi = np.maximum(base, tip) + 0.05
-    builder.box(_xyz(arm_lo[0], height, arm_lo[1]), _xyz(arm_hi[0], height - 0.12, arm_hi[1]), mat)
+    builder.box(xyz(arm_lo[0], height, arm_lo[1]), xyz(arm_hi[0], height - 0.12, arm_hi[1]), mat)
     head0, head1 = side.point(a - 0.2, 0.55 - 1.9), side.point(a + 0.2, 0.55 - 1.3)
     builder.box(
-        _xyz(head0[0], height + 0.05, head0[1]),
-        _xyz(head1[0], height - 0.25, head1[1]),
+        xyz(head0[0], height + 0.05, head0[1]),
+        xyz(head1[0], height - 0.25, head1[1]),
         material(LAMP, (0.75, 0.75, 0.7), metal, seed=builder.seed()),
     )
 
 
-def _sign(rng, builder: _Builder, side: _Side, a: float):
+def _sign(rng, builder: Builder, side: _Side, a: float):
     base = side.point(a, 0.4)
     pole_h = rng.uniform(2.2, 2.8)
     metal = material(METAL, (0.45, 0.46, 0.47), seed=builder.seed())
     w = 0.035
-    builder.box(_xyz(base[0] - w, pole_h, base[1] - w), _xyz(base[0] + w, 0.0, base[1] + w), metal)
+    builder.box(xyz(base[0] - w, pole_h, base[1] - w), xyz(base[0] + w, 0.0, base[1] + w), metal)
     size = rng.uniform(0.5, 0.8)
     tall = size * rng.choice([1.0, 1.0, 1.5])
     # The plate faces along the street: thin along the side direction.
@@ -458,19 +458,19 @@ def _sign(rng, builder: _Builder, side: _Side, a: float):
     plate = material(
         SIGN, colour, (0.9, 0.9, 0.9), params=(float(rng.integers(3)),), seed=builder.seed()
     )
-    builder.box(_xyz(p0[0], pole_h + tall, p0[1]), _xyz(p1[0], pole_h, p1[1]), plate)
+    builder.box(xyz(p0[0], pole_h + tall, p0[1]), xyz(p1[0], pole_h, p1[1]), plate)
 
 
-def _traffic_light(rng, builder: _Builder, side: _Side, a: float):
+def _traffic_light(rng, builder: Builder, side: _Side, a: float):
     base = side.point(a, 0.5)
     dark = material(DARK, (0.03, 0.03, 0.03), seed=builder.seed())
     w = 0.08
-    builder.box(_xyz(base[0] - w, 3.4, base[1] - w), _xyz(base[0] + w, 0.0, base[1] + w), dark)
+    builder.box(xyz(base[0] - w, 3.4, base[1] - w), xyz(base[0] + w, 0.0, base[1] + w), dark)
     h0, h1 = side.point(a - 0.15, 0.2), side.point(a + 0.15, 0.55)
-    builder.box(_xyz(h0[0], 3.6, h0[1]), _xyz(h1[0], 2.6, h1[1]), dark)
+    builder.box(xyz(h0[0], 3.6, h0[1]), xyz(h1[0], 2.6, h1[1]), dark)
 
 
-def _car(rng, builder: _Builder, centre_xz, heading_axis: int, direction: float, velocity=0.0):
+def _car(rng, builder: Builder, centre_xz, heading_axis: int, direction: float, velocity=0.0):
     """A car as four boxes: body, cabin and two axles of wheels.
 
     ``heading_axis`` 0 drives along ``X``, 2 along ``Z``; ``direction`` is +1 or -1.
@@ -497,7 +497,7 @@ def _car(rng, builder: _Builder, centre_xz, heading_axis: int, direction: float,
         lo[ax], hi[ax] = centre_xz[ax] + direction * a0, centre_xz[ax] + direction * a1
         lo[1 - ax], hi[1 - ax] = centre_xz[1 - ax] - w_half, centre_xz[1 - ax] + w_half
         builder.box(
-            _xyz(lo[0], y_top, lo[1]), _xyz(hi[0], y_bottom, hi[1]), mat, vehicle=True, velocity=vel
+            xyz(lo[0], y_top, lo[1]), xyz(hi[0], y_bottom, hi[1]), mat, vehicle=True, velocity=vel
         )
 
     box(-length / 2, length / 2, width / 2, body_top, 0.28, body)
@@ -520,7 +520,7 @@ _PARKING_DIRECTION = {FACE_NEG_X: 1.0, FACE_POS_X: -1.0, FACE_NEG_Z: -1.0, FACE_
 
 
 def _furnish_side(
-    rng, builder: _Builder, side: _Side, urban_row: bool, tree_rate: float, car_rate: float
+    rng, builder: Builder, side: _Side, urban_row: bool, tree_rate: float, car_rate: float
 ):
     street = side.street
     # Lamps on one side of the street, evenly spaced.
@@ -558,7 +558,7 @@ def _furnish_side(
 
 
 def _moving_cars(
-    rng, builder: _Builder, table: np.ndarray, n_streets: int, along_x: bool, span, density
+    rng, builder: Builder, table: np.ndarray, n_streets: int, along_x: bool, span, density
 ):
     """Cars in the travel lanes (right-hand traffic), with a speed along the street."""
     for i in range(n_streets):
@@ -663,7 +663,7 @@ def _sides_of_block(x0, x1, z0, z1, sx0, sx1, sz0, sz1) -> list[_Side]:
     return sides
 
 
-def _block(rng, builder: _Builder, extents, streets, urban: float):
+def _block(rng, builder: Builder, extents, streets, urban: float):
     (x0, x1), (z0, z1) = extents
     sx0, sx1, sz0, sz1 = streets
     urban_row = bool(rng.random() < urban)
@@ -677,7 +677,7 @@ def _block(rng, builder: _Builder, extents, streets, urban: float):
         params=(sidewalk, 0.0 if urban_row else 1.0, rng.uniform(0.4, 1.0)),
         seed=builder.seed(),
     )
-    builder.box(_xyz(x0, CURB_M, z0), _xyz(x1, 0.0, z1), top, shadow=False)
+    builder.box(xyz(x0, CURB_M, z0), xyz(x1, 0.0, z1), top, shadow=False)
     sides = _sides_of_block(x0, x1, z0, z1, sx0, sx1, sz0, sz1)
     claimed = []
     for side in sorted(sides, key=lambda s: -s.length):
@@ -739,7 +739,7 @@ def make_scene(seed: int, *, config: SceneConfig = SceneConfig()) -> Scene:
         raise ValueError(f"scene seed must be a non-negative integer, got {seed!r}")
     rng = np.random.default_rng(np.random.Philox(key=int(seed)))
     urban = float(rng.uniform(*config.urban))
-    builder = _Builder(rng)
+    builder = Builder(rng)
     n = config.n_streets
     streets_x = _street_table(rng, config, urban)
     streets_z = _street_table(rng, config, urban)
@@ -773,7 +773,7 @@ def _no_streets(config: SceneConfig) -> np.ndarray:
 
 
 def scene_from_builder(
-    builder: _Builder,
+    builder: Builder,
     seed: int,
     config: SceneConfig,
     *,
@@ -852,7 +852,7 @@ def scene_from_primitives(
             1,
             CENTRE_DASHED_WHITE,
         )
-    builder = _Builder(np.random.default_rng(0))
+    builder = Builder(np.random.default_rng(0))
     for box, mat in zip(boxes, box_material, strict=True):
         builder.box(box[:3], box[3:], mat)
     for ellipsoid, mat in zip(ellipsoids, ellipsoid_material, strict=True):

@@ -78,15 +78,15 @@ BOOK_COLOURS = np.concatenate([FABRIC_COLOURS, SIGN_COLOURS, [[0.80, 0.78, 0.70]
 class _Room:
     """A room's inside ``[x0, x1] x [z0, z1]``, ``height`` m, and the boxes placed in it."""
 
-    def __init__(self, rng: np.random.Generator, builder: layout._Builder, extents, height):
+    def __init__(self, rng: np.random.Generator, builder: layout.Builder, extents, height):
         self.rng, self.builder = rng, builder
         (self.x0, self.x1), (self.z0, self.z1) = extents
         self.height = height
 
     def box(self, lo_xhz, hi_xhz, mat, *, shadow=True):
         """A box from ``(x, height above the floor, z)`` corners."""
-        lo = layout._xyz(lo_xhz[0], lo_xhz[1], lo_xhz[2])
-        hi = layout._xyz(hi_xhz[0], hi_xhz[1], hi_xhz[2])
+        lo = layout.xyz(lo_xhz[0], lo_xhz[1], lo_xhz[2])
+        hi = layout.xyz(hi_xhz[0], hi_xhz[1], hi_xhz[2])
         self.builder.box(lo, hi, mat, shadow=shadow)
 
     def seed(self) -> float:
@@ -164,8 +164,8 @@ def _shell(rng, room: _Room) -> list[_Wall]:
         floor = material(SIDEWALK, tiles, tiles, (0.0, 0.0, rng.uniform(0.25, 1.0)), room.seed())
     else:
         floor = material(PLAIN, _pick(rng, np.concatenate([WOOD_COLOURS, FABRIC_COLOURS])))
-    lo = layout._xyz(x0 - t - 0.4, 0.0, z0 - t - 0.4)
-    b.box(lo, layout._xyz(x1 + t + 0.4, FLOOR_GAP_M, z1 + t + 0.4), floor, shadow=False)
+    lo = layout.xyz(x0 - t - 0.4, 0.0, z0 - t - 0.4)
+    b.box(lo, layout.xyz(x1 + t + 0.4, FLOOR_GAP_M, z1 + t + 0.4), floor, shadow=False)
     # A ceiling faces away from the sun and the sky light (the shader's ambient falls to a fifth
     # on downward faces); its albedo is raised to stand for the light the room reflects up.
     ceiling = material(PLAIN, _jitter(rng, (0.82, 0.81, 0.78), 0.08) * rng.uniform(1.5, 3.5))
@@ -470,7 +470,7 @@ def make_room(seed: int, *, config: layout.SceneConfig | None = None) -> layout.
     if not isinstance(seed, (int, np.integer)) or seed < 0:
         raise ValueError(f"room seed must be a non-negative integer, got {seed!r}")
     rng = np.random.default_rng(np.random.Philox(key=[int(seed), 0x1200]))
-    builder = layout._Builder(rng)
+    builder = layout.Builder(rng)
     w, d = rng.uniform(3.0, 10.0), rng.uniform(3.0, 12.0)
     extents = ((-w / 2, w / 2), (-d / 2, d / 2))
     room = _Room(rng, builder, extents, rng.uniform(2.4, 3.6))
