@@ -89,8 +89,10 @@ prepare_for_inference``; ``jaxcal`` now, against ``jaxcal-unprepared``, which tr
 every call and keeps Winograd's algorithm to 128-256 channels; ``--sizes 128x384 320x960
 --rounds 3 --steps 2 --variants jaxcal jaxcal-unprepared``, idle cores): inference at 128x384
 27.5 against 23.3 img/s, **1.13x** against 0.96x PyTorch's 24.4; at 320x960 3.90 against 3.40,
-**1.18x** against 1.02x PyTorch's 3.32 (spreads 3.36-3.94 and 3.35-3.43). The 512-channel layers
-now gain too. The >= 1.0x target is met for inference; training 0.90x at 128x384 and 1.01x at
+**1.18x** against 1.02x PyTorch's 3.32 (spreads 3.36-3.94 and 3.35-3.43). Run again with the
+two variants in the other order (a slower spell of the machine: PyTorch 21.4 and 3.33 img/s):
+**1.09x** against 0.96x and **1.13x** against 0.99x. The 512-channel layers now gain too. The
+>= 1.0x target is met for inference in both runs; training 0.90x and 0.98x at 128x384, 1.01x at
 320x960 (the training step differentiates, so it runs XLA's convolution either way).
 The ``jaxcal-onednn`` variant changes nothing on this jaxlib: its compiled programs hold the
 same Eigen convolutions and no oneDNN call (XLA was built without oneDNN).
