@@ -133,7 +133,7 @@ def _pick(rng, palette) -> np.ndarray:
 
 def _wall_material(rng, room: _Room, wall: _Wall, door: bool) -> np.ndarray:
     """The facade texture with its windows off (zero width): plain paint, panel seams or brick
-    courses, and on one wall in three a door (the texture's, snapped to a column)."""
+    courses, and on the door wall a door (the texture's, snapped to a column)."""
     index = int(rng.integers(len(WALL_COLOURS)))
     colour = _jitter(rng, WALL_COLOURS[index])
     style = int(rng.choice([0, 0, STYLE_PANELS, STYLE_BRICK]))
@@ -142,10 +142,11 @@ def _wall_material(rng, room: _Room, wall: _Wall, door: bool) -> np.ndarray:
     column = rng.uniform(0.6, 1.6)  # panel seams every half column
     floor_h = rng.uniform(0.5, 1.3) if style == STYLE_PANELS else room.height + 1.0
     trim = _pick(rng, TRIM_COLOURS)
-    params = (floor_h, column, 0.0, 0.0, room.height + 1.0, wall.face, style, rng.random(), 0.5)
-    # A door only where the wall is long enough to leave furniture room beside it.
+    door_at = rng.random()
+    # The texture draws its door on the face its code names: the inner face where the wall is
+    # long enough to leave furniture room beside the door, else the outer one (never seen).
     face = wall.face if door and wall.length > 2.5 else (wall.face ^ 1)
-    params = (*params[:5], face, *params[6:])
+    params = (floor_h, column, 0.0, 0.0, room.height + 1.0, face, style, door_at, 0.5)
     return material(FACADE, colour, trim, params, room.seed())
 
 
