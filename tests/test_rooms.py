@@ -102,3 +102,46 @@ def test_the_indoor_viewpoint_needs_a_room():
     options = sequences.RenderOptions(viewpoint="indoor")
     with pytest.raises(ValueError, match="needs a room scene"):
         sequences.random_view_poses(layout.make_scene(3), 1, np.random.default_rng(0), options)
+
+
+def test_the_door_the_texture_draws_is_kept_free_of_furniture():
+    """The facade texture itself draws the door: sampled along the wall at 1 m, its door pixels
+    lie inside the gap the furnishing left (``_door_gap``), and nothing placed along that wall
+    stands in the gap (a piece along the next wall may reach across a door near a corner: not
+    modelled, docs/scenes.md)."""
+    import jax.numpy as jnp
+
+    from jaxcal.scenes import textures
+
+    doors = 0
+    for seed in range(30):
+        room = rooms.make_room(seed)
+        walls = rooms._walls(rooms._Room(None, None, ((room.room[0], room.room[2]),
+                                                      (room.room[1], room.room[3])), room.room[4]))  # fmt: skip
+        for wall, mat in zip(walls, room.box_material[:4], strict=True):
+            gap = rooms._door_gap(wall, mat)
+            if gap is None:
+                continue
+            doors += 1
+            face_w = wall.length + 2 * rooms.WALL_THICK_M
+            u = np.linspace(0.0, face_w, 4001, dtype=np.float32)
+            rgb, _ = textures.facade(
+                jnp.asarray(u), face_w, 1.0, room.room[4], 1e-4, 1e-4, True,
+                jnp.asarray(mat)[:, None], jnp.int32(0),
+            )  # fmt: skip
+            door_rgb = mat[layout.M_RGB2] * 0.35 + 0.03
+            is_door = np.all(np.abs(np.asarray(rgb) - door_rgb[:, None]) < 2e-3, axis=0)
+            assert is_door.any()
+            a = u[is_door] - rooms.WALL_THICK_M
+            if wall.along.sum() < 0:  # the wall runs against the texture's axis
+                a = wall.length - a
+            assert gap[0] <= a.min() and a.max() <= gap[1]
+            # Nothing set against this wall stands in front of the door (up to its 2.3 m).
+            lo, hi = wall.point(gap[0] + 0.05, 0.0), wall.point(gap[1] - 0.05, 0.05)
+            x0, x1 = sorted((lo[0], hi[0]))
+            z0, z1 = sorted((lo[1], hi[1]))
+            boxes = room.boxes[SHELL + 4 : room.n_boxes]  # after the shell and skirting boards
+            overlap = (boxes[:, 0] < x1) & (boxes[:, 3] > x0) & (boxes[:, 2] < z1) & (
+                boxes[:, 5] > z0) & (boxes[:, 4] > -2.3)  # fmt: skip
+            assert not overlap.any(), (seed, boxes[overlap])
+    assert doors >= 10
