@@ -116,8 +116,8 @@ def test_the_door_the_texture_draws_is_kept_free_of_furniture():
     doors = 0
     for seed in range(30):
         room = rooms.make_room(seed)
-        walls = rooms._walls(rooms._Room(None, None, ((room.room[0], room.room[2]),
-                                                      (room.room[1], room.room[3])), room.room[4]))  # fmt: skip
+        x0, z0, x1, z1, height = room.room
+        walls = rooms._walls(rooms._Room(None, None, ((x0, x1), (z0, z1)), height))
         for wall, mat in zip(walls, room.box_material[:4], strict=True):
             gap = rooms._door_gap(wall, mat)
             if gap is None:
