@@ -254,19 +254,18 @@ def jax_programs(hw, batch, compute_dtype, compiler_options=None, barrier=True, 
         return nnx.split(net, nnx.Param, nnx.BatchStat, models.TransformedKernel)
 
     state = (model_state["params"], model_state["batch_stats"], tx.init(model_state["params"]))
-    prepared_graphdef = prepare(state)[0]
-
-    def infer_prepared(params, batch_stats, transformed, images):
-        net = nnx.merge(prepared_graphdef, params, batch_stats, transformed)
-        return net(images, train=False)
-
-    compiled_prepared = jax.jit(infer_prepared, compiler_options=compiler_options)
-    kernels = []
+    prepared = {}
 
     def infer_with_prepared_kernels(state, images):
-        if not kernels:  # once, as a Predictor does at load
-            kernels.append(prepare(state)[1:])
-        return compiled_prepared(*kernels[0], images)
+        if not prepared:  # once, as a Predictor does at load
+            prepared_graphdef, *prepared["arrays"] = prepare(state)
+
+            def infer_prepared(params, batch_stats, transformed, images):
+                net = nnx.merge(prepared_graphdef, params, batch_stats, transformed)
+                return net(images, train=False)
+
+            prepared["run"] = jax.jit(infer_prepared, compiler_options=compiler_options)
+        return prepared["run"](*prepared["arrays"], images)
 
     return (
         jax.jit(train_step, donate_argnums=0, compiler_options=compiler_options),

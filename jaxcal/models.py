@@ -180,13 +180,11 @@ def prepare_for_inference(model: nnx.Module) -> nnx.Module:
     ``model``, changed in place. Call it on final weights (an inference network: the
     ``Predictor`` does at load): evaluated, a convolution uses the kernel transformed here, even
     if ``kernel`` changed since; differentiated, it uses ``kernel`` alone."""
-    low, high = winograd.PREPARED_FEATURES
     for _, module in nnx.iter_modules(model):
         if (
             isinstance(module, Conv)
             and module.winograd_shaped()
-            and low <= module.in_features <= high
-            and low <= module.out_features <= high
+            and winograd.features_in_range(module.in_features, module.out_features, prepared=True)
         ):
             kernel = module.kernel[...]
             module.transformed_kernel = TransformedKernel(winograd.transformed_kernel(kernel))

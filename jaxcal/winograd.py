@@ -158,11 +158,16 @@ def applies(
     feature counts in the measured range, at least :data:`MIN_BLOCKS` blocks. With its kernel
     transformed beforehand (``prepared``), the range and the block limit are
     :data:`PREPARED_FEATURES` and :data:`MIN_PREPARED_BLOCKS`."""
-    low, high = PREPARED_FEATURES if prepared else (MIN_FEATURES, MAX_FEATURES)
     return (
         jax.default_backend() == "cpu"
         and jnp.dtype(dtype) == jnp.float32
-        and low <= in_features <= high
-        and low <= out_features <= high
+        and features_in_range(in_features, out_features, prepared)
         and blocks >= (MIN_PREPARED_BLOCKS if prepared else MIN_BLOCKS)
     )
+
+
+def features_in_range(in_features: int, out_features: int, prepared: bool = False) -> bool:
+    """Both feature counts within the measured range: ``MIN_FEATURES`` to ``MAX_FEATURES``, or
+    :data:`PREPARED_FEATURES` for a kernel transformed beforehand."""
+    low, high = PREPARED_FEATURES if prepared else (MIN_FEATURES, MAX_FEATURES)
+    return low <= in_features <= high and low <= out_features <= high

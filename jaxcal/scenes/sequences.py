@@ -436,8 +436,6 @@ def _handheld_angles(rng: np.random.Generator, along_x: bool, fixed_height: floa
 
 ROOM_WALL_CLEARANCE_M = 0.45
 ROOM_FURNITURE_CLEARANCE_M = 0.3
-
-
 ROOM_VIEW_DEPTH_M = 1.8
 
 
