@@ -8,6 +8,11 @@ from __future__ import annotations
 
 import importlib
 
+from jaxcal import allocator
+
+# Before any jaxcal module loads jax: XLA's CPU buffers come from this heap (see allocator.py).
+allocator.tune()
+
 __version__ = "0.1.0"
 
 _EXPORTS = {
