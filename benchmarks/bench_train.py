@@ -96,6 +96,34 @@ two variants in the other order (a slower spell of the machine: PyTorch 21.4 and
 320x960 (the training step differentiates, so it runs XLA's convolution either way).
 The ``jaxcal-onednn`` variant changes nothing on this jaxlib: its compiled programs hold the
 same Eigen convolutions and no oneDNN call (XLA was built without oneDNN).
+
+The C heap (:mod:`jaxcal.allocator`, which ``import jaxcal`` applies, so PyTorch in the same
+process gets it too; ``JAXCAL_TUNE_MALLOC=0`` before the run to compare): glibc had served every
+large buffer of every step with fresh pages. ``--sizes 128x384 320x960 --rounds 3 --steps 2
+--variants jaxcal``, off and on, twice each (a slower day of the machine: PyTorch's 128x384
+train step 4.7-6.3 img/s): 128x384 train 4.59 and 5.30 img/s off, 6.01 and 5.86 on (+13 to
++31 %), PyTorch's alike (4.67 and 5.75 off, 6.33 and 6.00 on), so the ratio stayed at 0.92-0.98x;
+at 320x960 +7 %. Inference moved within the drift.
+
+Winograd's algorithm in the training step too, and F(4x4, 3x3) instead of F(2x2, 3x3)
+(:mod:`jaxcal.winograd`: the forward pass and the input's gradient of the 64-256 channel
+layers, 64-512 for a prepared inference network), against ``jaxcal-xla-training`` (XLA's
+convolution forward and backward in the training step) and ``jaxcal-no-winograd``:
+``--sizes 128x384 320x960 --rounds 3 --steps 2 --variants jaxcal jaxcal-xla-training
+jaxcal-no-winograd``, idle cores:
+
+- 128x384: train 6.55 img/s, **1.02x** PyTorch's 6.42 (XLA's training convolution 0.91x, no
+  Winograd at all 0.90x); inference 29.4 img/s, **1.30x** PyTorch's 22.6 (no Winograd 0.84x);
+- 320x960: train 0.96 img/s, **1.10x** PyTorch's 0.87 (0.98x, 0.97x); inference 5.01 img/s,
+  **1.36x** PyTorch's 3.68 (0.84x);
+- run again with the variants in the opposite order: train **1.04x** (0.94x, 1.00x) and
+  **1.13x** (0.98x, 1.04x), inference **1.32x** (0.85x) and **1.33x** (0.81x).
+
+The >= 1.0x target is met for training and inference at both sizes, in both runs.
+
+With F(2x2, 3x3) in the training step (the same two 128-256 channel ranges; two runs, the
+variants in either order): train 1.04x and 0.95x at 128x384 against 0.97x and 0.89x with XLA's
+training convolution, 1.05x and 1.00x at 320x960 against 0.87x and 0.99x.
 """
 
 from __future__ import annotations
@@ -108,6 +136,7 @@ import platform
 import statistics
 import sys
 import time
+import typing
 import unittest.mock
 
 SIZES = {"128x384": ((128, 384), 16), "320x960": ((320, 960), 4)}
@@ -155,25 +184,40 @@ def _jaxcal_options(**extra) -> dict:
     return {**(compilation.compiler_options() or {}), **extra}
 
 
-# jaxcal variants: (compute dtype, XLA compiler options of the jitted programs, whether the
-# convolutions' inputs pass jaxcal's fusion barrier when differentiated, how the inference
-# program's convolutions run: "prepared" through Winograd's algorithm where it applies, the
-# kernels transformed once beforehand as the Predictor does at load (jaxcal.winograd,
-# jaxcal.models.prepare_for_inference), "per-call" transformed in the program, "off" XLA's).
+class Variant(typing.NamedTuple):
+    """A jaxcal configuration to time."""
+
+    compute_dtype: str
+    # XLA compiler options of the jitted programs
+    compiler_options: dict | None
+    # whether the convolutions' inputs pass jaxcal's fusion barrier when differentiated
+    barrier: bool
+    # how the inference program's convolutions run: "prepared" through Winograd's algorithm
+    # where it applies, the kernels transformed once beforehand as the Predictor does at load
+    # (jaxcal.winograd, jaxcal.models.prepare_for_inference), "per-call" transformed in the
+    # program, "off" XLA's (in the training step too)
+    conv: str
+    # the training step's: "winograd" where it applies (jaxcal.winograd.conv3x3), "xla" XLA's
+    # forward and backward
+    training_conv: str = "winograd"
+
+
 JAX_VARIANTS = {
     # jaxcal as it trains: YNNPACK keeps the reductions, the convolutions go to Eigen, the
     # concurrency scheduler (jaxcal.compilation), the fusion barrier on.
-    "jaxcal": ("float32", compilation.compiler_options(), True, "prepared"),
-    "jaxcal-bf16": ("bfloat16", compilation.compiler_options(), True, "prepared"),
+    "jaxcal": Variant("float32", compilation.compiler_options(), True, "prepared"),
+    "jaxcal-bf16": Variant("bfloat16", compilation.compiler_options(), True, "prepared"),
     # jaxcal's compiler options without the fusion barrier.
-    "jaxcal-no-barrier": ("float32", compilation.compiler_options(), False, "prepared"),
+    "jaxcal-no-barrier": Variant("float32", compilation.compiler_options(), False, "prepared"),
     # XLA's defaults: YNNPACK takes the convolutions too (its weight gradient is the slow case).
-    "jaxcal-xla-default": ("float32", None, False, "prepared"),
+    "jaxcal-xla-default": Variant("float32", None, False, "prepared"),
     # YNNPACK off: Eigen convolutions, XLA's own reductions (slow over the batch axes).
-    "jaxcal-ynn-off": ("float32", {"xla_cpu_experimental_ynn_fusion_type": ""}, False, "prepared"),
+    "jaxcal-ynn-off": Variant(
+        "float32", {"xla_cpu_experimental_ynn_fusion_type": ""}, False, "prepared"
+    ),
     # jaxcal before the concurrency scheduler joined its options (the figures above that name
     # ``jaxcal`` were measured so).
-    "jaxcal-default-scheduler": (
+    "jaxcal-default-scheduler": Variant(
         "float32",
         _jaxcal_options(xla_cpu_scheduler_type="CPU_SCHEDULER_TYPE_DEFAULT"),
         True,
@@ -181,24 +225,29 @@ JAX_VARIANTS = {
     ),
     # as jaxcal, with one more XLA lever each: 512-bit vectors in XLA's own loops, fast math,
     # the convolutions through oneDNN.
-    "jaxcal-vec512": (
+    "jaxcal-vec512": Variant(
         "float32",
         _jaxcal_options(xla_cpu_prefer_vector_width=512),
         True,
         "prepared",
     ),
-    "jaxcal-fast-math": (
+    "jaxcal-fast-math": Variant(
         "float32",
         _jaxcal_options(xla_cpu_enable_fast_math=True),
         True,
         "prepared",
     ),
-    "jaxcal-onednn": ("float32", _jaxcal_options(xla_cpu_use_onednn=True), True, "prepared"),
+    "jaxcal-onednn": Variant("float32", _jaxcal_options(xla_cpu_use_onednn=True), True, "prepared"),
     # as jaxcal, every convolution through XLA's own (jaxcal.winograd off).
-    "jaxcal-no-winograd": ("float32", compilation.compiler_options(), True, "off"),
+    "jaxcal-no-winograd": Variant("float32", compilation.compiler_options(), True, "off"),
     # as jaxcal, the kernels Winograd's algorithm evaluates transformed at every call, and in
     # its first range only (128-256 channels, MIN_BLOCKS), as before prepare_for_inference.
-    "jaxcal-unprepared": ("float32", compilation.compiler_options(), True, "per-call"),
+    "jaxcal-unprepared": Variant("float32", compilation.compiler_options(), True, "per-call"),
+    # as jaxcal, the training step through XLA's convolution forward and backward (Winograd's
+    # algorithm where a convolution is evaluated only, as before it took the training step).
+    "jaxcal-xla-training": Variant(
+        "float32", compilation.compiler_options(), True, "prepared", training_conv="xla"
+    ),
 }
 # The figures above name jaxcal plus the concurrency scheduler so; it is in jaxcal's options now.
 JAX_VARIANTS["jaxcal-concurrent"] = JAX_VARIANTS["jaxcal"]
@@ -211,6 +260,25 @@ def winograd_convolutions(enabled: bool):
     return unittest.mock.patch.object(winograd, "applies", lambda *args, **kwargs: False)
 
 
+@jax.custom_vjp
+def _winograd_when_evaluated_only(x, kernel):
+    return winograd.winograd_conv3x3(x, kernel)
+
+
+_winograd_when_evaluated_only.defvjp(
+    lambda x, kernel: (winograd.xla_conv3x3(x, kernel), (x, kernel)),
+    lambda residuals, cotangent: jax.vjp(winograd.xla_conv3x3, *residuals)[1](cotangent),
+)
+
+
+def training_convolutions(kind: str):
+    """While tracing: jaxcal's differentiated convolutions as they are ("winograd"), or XLA's
+    forward and backward wherever Winograd's algorithm applies ("xla")."""
+    if kind == "winograd":
+        return contextlib.nullcontext()
+    return unittest.mock.patch.object(winograd, "conv3x3", _winograd_when_evaluated_only)
+
+
 def fusion_barrier(enabled: bool):
     """While tracing: jaxcal's fusion barrier as it is, or replaced by the identity."""
     if enabled:
@@ -218,11 +286,11 @@ def fusion_barrier(enabled: bool):
     return unittest.mock.patch.object(compilation, "weight_gradient_input", lambda x: x)
 
 
-def jax_programs(hw, batch, compute_dtype, compiler_options=None, barrier=True, conv="prepared"):
+def jax_programs(hw, batch, variant: Variant):
     """``(train_step(state, images, labels) -> state, infer(state, images) -> outputs,
-    initial state)``, jitted with ``compiler_options``, with or without the fusion barrier, the
-    inference convolutions as ``conv`` says (see JAX_VARIANTS). With prepared kernels, ``infer``
-    transforms them from the state it first sees, once, outside its compiled program."""
+    initial state)`` of a :class:`Variant`. With prepared kernels, ``infer`` transforms them
+    from the state it first sees, once, outside its compiled program."""
+    compute_dtype, compiler_options, barrier, conv, training_conv = variant
     fast_conv = conv != "off"
     model = models.create_model("deepsup", compute_dtype=compute_dtype, rngs=nnx.Rngs(0))
     graphdef, model_state = checkpoints.split_model(model)
@@ -234,7 +302,11 @@ def jax_programs(hw, batch, compute_dtype, compiler_options=None, barrier=True, 
 
         def loss_fn(params):
             net = nnx.merge(graphdef, params, batch_stats)
-            with fusion_barrier(barrier), winograd_convolutions(fast_conv):
+            with (
+                fusion_barrier(barrier),
+                winograd_convolutions(fast_conv),
+                training_convolutions(training_conv),
+            ):
                 out = net(images, train=True)
             loss = sum(jnp.mean(jnp.abs(out[k] - labels[k])) / widths[k] for k in NAMES)
             return loss, nnx.to_pure_dict(nnx.state(net, nnx.BatchStat))
@@ -442,8 +514,7 @@ def measure(contenders: dict, batch: int, rounds: int, steps: int) -> dict:
 
 
 def jax_contenders(name, hw, batch, images, labels):
-    compute_dtype, options, barrier, conv = JAX_VARIANTS[name]
-    train_step, infer, state = jax_programs(hw, batch, compute_dtype, options, barrier, conv)
+    train_step, infer, state = jax_programs(hw, batch, JAX_VARIANTS[name])
     holder = [state]
 
     def train():

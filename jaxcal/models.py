@@ -126,10 +126,10 @@ class Conv(nnx.Conv):
     """``nnx.Conv`` whose input goes through :func:`jaxcal.compilation.weight_gradient_input`
     (on CPU, XLA would otherwise recompute the input's BatchNorm and ReLU inside a slow
     transpose for the weight gradient). A padded 3x3 stride-1 convolution of 128-256 channels
-    in float32 on CPU, on a large enough image, evaluates through Winograd's algorithm
-    (:mod:`jaxcal.winograd`; XLA's own convolution where it is differentiated); after
-    :func:`prepare_for_inference`, with its kernel transformed once, and from 128 to 512
-    channels."""
+    in float32 on CPU, on a large enough image, runs Winograd's algorithm
+    (:mod:`jaxcal.winograd`; differentiated, for the input's gradient too, the kernel's
+    gradient being XLA's); after :func:`prepare_for_inference`, with its kernel transformed
+    once, from 128 to 512 channels."""
 
     def __call__(self, inputs: jax.Array) -> jax.Array:
         inputs = compilation.weight_gradient_input(inputs)

@@ -1,32 +1,39 @@
-"""Winograd's F(2x2, 3x3) convolution for inference on CPU.
+"""Winograd's F(4x4, 3x3) convolution on CPU, for inference and training.
 
-A 3x3 stride-1 convolution computes each 2x2 block of outputs from a 4x4 tile of inputs. In
+A 3x3 stride-1 convolution computes each 4x4 block of outputs from a 6x6 tile of inputs. In
 Winograd's minimal filtering algorithm (Lavin and Gray, CVPR 2016) the tile and the kernel are
-each transformed into 16 values per channel (``V = B^T d B``, ``U = G g G^T``), the 16 transformed
-positions become 16 independent matrix products over the channels (``M = V U``, one GEMM each),
-and ``A^T M A`` gives the 2x2 outputs: 16 multiplications per output block and channel pair where
-the direct convolution needs 36, 2.25 times fewer.
+each transformed into 36 values per channel (``V = B^T d B``, ``U = G g G^T``), the 36
+transformed positions become 36 independent matrix products over the channels (``M = V U``, one
+GEMM each), and ``A^T M A`` gives the 4x4 outputs: 36 multiplications per output block and
+channel pair where the direct convolution needs 144, 4 times fewer.
 
 XLA's CPU backend runs ``lax.conv_general_dilated`` through Eigen's spatial convolution, which
 PyTorch's oneDNN kernels beat. Here the transforms are element-wise fusions and the products one
-batched ``dot_general``, which XLA sends to its matrix kernels. The transforms read and write 4
-times the activation, so they pay where the channels are many and the image is small. Measured
-inside the whole of ResNet-34 (2-core x86; a probe routing each set of layers through it),
-inference ran fastest with the layers of 128 and 256 channels through it: +16 % at 128x384 and
-at 320x960 against XLA's convolution for all, ahead of 256 alone (+8 and +11 %), of 128-512 (+11 and
-+17 %) and of 64-256 (+12 and +15 %). On their own the 64-channel layers (large images, few
-channels) lost 3x, and the 512-channel layers lost too (their transformed kernels, 16 x 512 x
-512, are made at each call). :data:`MIN_FEATURES` and :data:`MAX_FEATURES` keep that choice.
-An inference network transforms its kernels once instead (``jaxcal.models.
-prepare_for_inference``, which ``jaxcal.inference.Predictor`` calls at load;
-:func:`conv3x3_prepared`), and then the layers of 128-512 channels gain
-(:data:`PREPARED_FEATURES`, :data:`MIN_PREPARED_BLOCKS`). Against PyTorch
-(``benchmarks/bench_train.py``, variants ``jaxcal``, ``jaxcal-unprepared`` and
-``jaxcal-no-winograd``): see its docstring.
+batched ``dot_general``, which XLA sends to its matrix kernels. The transforms read and write
+2.25 times the activation (36 values per 16 outputs), so they pay where the channels are many
+and the image is not too small. F(2x2, 3x3), which this module ran first (16 products per 2x2
+block, 2.25 times fewer multiplications, 4 times the activation written), was slower in every
+layer measured: 14.5 against 16.1 ms for a 128-channel layer of a 128x384 batch of 16 with F(4x4)
+(XLA 21.6), 11.4 against 13.7 at 256 channels (21.0), and at 64 channels F(2x2) only tied XLA's
+convolution where F(4x4) gained 13 %. The layer ranges (:data:`MIN_FEATURES`,
+:data:`MAX_FEATURES`, :data:`MIN_BLOCKS`) are where it gained, measured layer by layer. An
+inference network transforms its kernels once (``jaxcal.models.prepare_for_inference``, which
+``jaxcal.inference.Predictor`` calls at load; :func:`conv3x3_prepared`), and then the
+512-channel layers gain as well (:data:`PREPARED_FEATURES`, :data:`MIN_PREPARED_BLOCKS`); their
+transformed kernels take 2.25 times the kernels' memory (36 / 16 more than F(2x2)'s).
 
-Only the value changes, by float32 rounding (about 1e-6 of the output's scale): a convolution
-that is differentiated runs XLA's own convolution forward and backward (:func:`conv3x3`), so
-training is as before.
+Differentiated (:func:`conv3x3`), the forward pass and the input's gradient run Winograd's
+algorithm as well: the input's gradient of a padded 3x3 stride-1 convolution is the convolution
+of the output's cotangent with the kernel turned half a turn, its channels swapped
+(:func:`input_gradient`). The kernel's gradient stays XLA's (:func:`kernel_gradient`): written
+as F(2x2)'s 16 products over the blocks (``dU = V^T (A dY A^T)``, then ``G^T dU G``) it ran 34
+against 28 ms for a 128-channel layer of a 128x384 batch of 16 and 24 against 23 ms at 256
+channels. Against PyTorch (``benchmarks/bench_train.py``; variants ``jaxcal``,
+``jaxcal-xla-training``, which runs XLA's convolution forward and backward in the training
+step, and ``jaxcal-no-winograd``): see its docstring.
+
+Only the values change, by float32 rounding (about 2e-6 of the output's scale, gradients
+alike).
 """
 
 from __future__ import annotations
@@ -36,27 +43,54 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-MIN_FEATURES = 128
+# Measured layer by layer (2-core x86, F(4x4, 3x3), the C heap tuned by jaxcal.allocator;
+# ResNet-34's layers at 128x384, batch 16, and at 320x960, batch 4), against XLA's convolution:
+# forward and input's gradient 1.6-2.1x as fast at 128 and 256 channels, 1.1-1.3x at 64; with the
+# kernel transformed at each call the 512-channel layers lost (28.5 against 23.1 ms, its input's
+# gradient 44 against 27), once beforehand they ran twice as fast (11.8 against 23.1 ms).
+MIN_FEATURES = 64
 MAX_FEATURES = 256
-# Output blocks (2x2 each) over the batch below which the transforms' fixed cost wins: the shipped
-# width-16 network's 128-channel layer 4 on one 64x192 image (3 blocks) ran 7.1 ms an image
-# through it against 5.9 through XLA's convolution; the smallest layer measured faster had 300
-# blocks (256 channels at 20x60).
-MIN_BLOCKS = 256
+# Output blocks (4x4 each) over the batch below which the transforms' fixed cost wins: a
+# 128-channel layer of 64 blocks (the shipped width-16 network's layer 4, 64x192, batch 32) ran
+# 3.0 against 1.1 ms; 64 channels at 384 blocks came out even.
+MIN_BLOCKS = 192
 # With the kernels transformed once at load (conv3x3_prepared, models.prepare_for_inference),
-# what is left per call is the activations' transforms, and the 512-channel layers pay too.
-# Measured in the whole network (2-core x86, prepared against per-call kernels): ResNet-34 at
-# 128x384, batch 16, +17 % with 128-512 channels and no block limit (+5 % with 128-256, +13 %
-# with 64-512); at 320x960, batch 4, +15 % (+2 %, +9 %). The shipped width-16 network at 64x192
-# lost 9 % with its 128-channel layer 4 through it at a batch of 32 (96 blocks): hence the limit,
-# under the smallest layer measured faster (512 channels at 192 blocks, 1.5x a direct one).
-PREPARED_FEATURES = (128, 512)
-MIN_PREPARED_BLOCKS = 128
+# what is left per call is the activations' transforms, and the 512-channel layers pay too, down
+# to 48 blocks (ResNet-34's layer 4 at 128x384, batch 16).
+PREPARED_FEATURES = (64, 512)
+MIN_PREPARED_BLOCKS = 48
 
-# F(2x2, 3x3) in Lavin and Gray's notation: Y = A^T [(G g G^T) * (B^T d B)] A.
-_B_T = np.array([[1, 0, -1, 0], [0, 1, 1, 0], [0, -1, 1, 0], [0, 1, 0, -1]], np.float32)
-_G = np.array([[1, 0, 0], [0.5, 0.5, 0.5], [0.5, -0.5, 0.5], [0, 0, 1]], np.float32)
-_A_T = np.array([[1, 1, 1, 0], [0, 1, -1, -1]], np.float32)
+# F(4x4, 3x3) in Lavin and Gray's notation: Y = A^T [(G g G^T) * (B^T d B)] A, each 4x4 block
+# of outputs from a 6x6 tile of inputs.
+_B_T = np.array(
+    [
+        [4, 0, -5, 0, 1, 0],
+        [0, -4, -4, 1, 1, 0],
+        [0, 4, -4, -1, 1, 0],
+        [0, -2, -1, 2, 1, 0],
+        [0, 2, -1, -2, 1, 0],
+        [0, 4, 0, -5, 0, 1],
+    ],
+    np.float32,
+)
+_G = np.array(
+    [
+        [1 / 4, 0, 0],
+        [-1 / 6, -1 / 6, -1 / 6],
+        [-1 / 6, 1 / 6, -1 / 6],
+        [1 / 24, 1 / 12, 1 / 6],
+        [1 / 24, -1 / 12, 1 / 6],
+        [0, 0, 1],
+    ],
+    np.float32,
+)
+_A_T = np.array(
+    [[1, 1, 1, 1, 1, 0], [0, 1, -1, 2, -2, 0], [0, 1, 1, 4, 4, 0], [0, 1, -1, 8, -8, 1]],
+    np.float32,
+)
+BLOCK = _A_T.shape[0]  # the side of a block of outputs
+TILE = _B_T.shape[0]  # the side of its tile of inputs
+POINTS = TILE * TILE  # transformed values per tile and channel: one matrix product each
 
 
 def _combine(matrix: np.ndarray, parts: list) -> list:
@@ -68,68 +102,109 @@ def _combine(matrix: np.ndarray, parts: list) -> list:
 
 
 def transformed_kernel(kernel: jax.Array) -> jax.Array:
-    """``G g G^T`` of an HWIO kernel ``(3, 3, C, K)``: ``(16, C, K)``, row-major over ``(a, b)``."""
+    """``G g G^T`` of an HWIO kernel ``(3, 3, C, K)``: ``(POINTS, C, K)``, row-major over
+    ``(a, b)``."""
     u = jnp.einsum("ai,ijck,bj->abck", _G, kernel, _G, precision=lax.Precision.HIGHEST)
-    return u.reshape(16, *kernel.shape[2:])
+    return u.reshape(POINTS, *kernel.shape[2:])
+
+
+def _tile_grid(h: int, w: int) -> tuple[int, int]:
+    """The output blocks' grid of an ``h`` x ``w`` image (a partial block at a ragged edge)."""
+    return -(-h // BLOCK), -(-w // BLOCK)
+
+
+def _input_transform(x: jax.Array) -> jax.Array:
+    """``B^T d B`` of every input tile of ``x (N, H, W, C)`` at stride ``BLOCK``:
+    ``(POINTS, T, C)``."""
+    n, h, w, c = x.shape
+    tiles_h, tiles_w = _tile_grid(h, w)
+    # One pixel of padding in front, and behind enough for whole tiles.
+    padding = ((0, 0), (1, BLOCK * tiles_h + 1 - h), (1, BLOCK * tiles_w + 1 - w), (0, 0))
+    padded = jnp.pad(x, padding)
+    # Separably: the tile's rows first, then its columns.
+    rows = [padded[:, i : i + BLOCK * tiles_h : BLOCK] for i in range(TILE)]
+    values = []
+    for row in _combine(_B_T, rows):
+        columns = [row[:, :, j : j + BLOCK * tiles_w : BLOCK] for j in range(TILE)]
+        values += _combine(_B_T, columns)
+    return jnp.stack(values).reshape(POINTS, n * tiles_h * tiles_w, c)
+
+
+def _output_transform(m: jax.Array, image_shape) -> jax.Array:
+    """``A^T M A`` of the products ``m (POINTS, T, K)``, the blocks interleaved back into an
+    image of ``image_shape (N, H, W)``: ``(N, H, W, K)``."""
+    n, h, w = image_shape
+    tiles_h, tiles_w = _tile_grid(h, w)
+    m = m.reshape(TILE, TILE, n, tiles_h, tiles_w, -1)
+    out_rows = _combine(_A_T, [m[a] for a in range(TILE)])
+    blocks = [_combine(_A_T, [r[b] for b in range(TILE)]) for r in out_rows]
+    y = jnp.stack([jnp.stack(block, axis=3) for block in blocks], axis=2)
+    return y.reshape(n, BLOCK * tiles_h, BLOCK * tiles_w, -1)[:, :h, :w]
 
 
 def winograd_conv3x3(x: jax.Array, kernel: jax.Array, transformed=None) -> jax.Array:
     """The 3x3 convolution of ``x (N, H, W, C)`` with ``kernel (3, 3, C, K)``, stride 1, one
     pixel of zero padding on every side (PyTorch's ``padding=1``): ``(N, H, W, K)``.
     ``transformed``: the kernel's :func:`transformed_kernel`, made once beforehand (else here)."""
-    n, h, w, c = x.shape
+    c = x.shape[-1]
     if kernel.shape[:3] != (3, 3, c):
         raise ValueError(f"kernel must be (3, 3, {c}, K) for input {x.shape}, got {kernel.shape}")
     if transformed is None:
         transformed = transformed_kernel(kernel)
-    elif transformed.shape != (16, *kernel.shape[2:]):
+    elif transformed.shape != (POINTS, *kernel.shape[2:]):
         raise ValueError(
-            f"transformed kernel must be (16, {c}, {kernel.shape[3]}), got {transformed.shape}"
+            f"transformed kernel must be ({POINTS}, {c}, {kernel.shape[3]}), "
+            f"got {transformed.shape}"
         )
-    tiles_h, tiles_w = -(-h // 2), -(-w // 2)  # the output blocks' grid
-    # One pixel of padding in front, and behind enough for whole 4x4 tiles at stride 2.
-    padded = jnp.pad(x, ((0, 0), (1, 2 * tiles_h + 1 - h), (1, 2 * tiles_w + 1 - w), (0, 0)))
-    # B^T d B, separably: the tile's rows first, then its columns.
-    rows = [padded[:, i : i + 2 * tiles_h : 2] for i in range(4)]
-    values = []
-    for row in _combine(_B_T, rows):
-        columns = [row[:, :, j : j + 2 * tiles_w : 2] for j in range(4)]
-        values += _combine(_B_T, columns)
-    v = jnp.stack(values).reshape(16, n * tiles_h * tiles_w, c)
-    m = lax.dot_general(v, transformed, (((2,), (1,)), ((0,), (0,))))
-    m = m.reshape(4, 4, n, tiles_h, tiles_w, -1)
-    # A^T M A: rows, then columns; then the 2x2 blocks interleaved back into the image.
-    out_rows = _combine(_A_T, [m[a] for a in range(4)])
-    blocks = [_combine(_A_T, [r[b] for b in range(4)]) for r in out_rows]
-    y = jnp.stack([jnp.stack(block, axis=3) for block in blocks], axis=2)
-    return y.reshape(n, 2 * tiles_h, 2 * tiles_w, -1)[:, :h, :w]
+    products = lax.dot_general(_input_transform(x), transformed, (((2,), (1,)), ((0,), (0,))))
+    return _output_transform(products, x.shape[:3])
 
 
-def _direct(x: jax.Array, kernel: jax.Array) -> jax.Array:
+def xla_conv3x3(x: jax.Array, kernel: jax.Array) -> jax.Array:
+    """The same convolution through XLA's own (``lax.conv_general_dilated``)."""
     return lax.conv_general_dilated(
         x, kernel, (1, 1), ((1, 1), (1, 1)), dimension_numbers=("NHWC", "HWIO", "NHWC")
     )
 
 
+def input_gradient(cotangent: jax.Array, kernel: jax.Array) -> jax.Array:
+    """The gradient of a padded 3x3 stride-1 convolution with respect to its input: the
+    convolution of the output's ``cotangent`` with ``kernel`` turned half a turn and its
+    channels swapped, itself padded, 3x3 and stride 1, so Winograd's as well."""
+    return winograd_conv3x3(cotangent, jnp.flip(kernel, (0, 1)).transpose(0, 1, 3, 2))
+
+
+def kernel_gradient(x: jax.Array, cotangent: jax.Array) -> jax.Array:
+    """The gradient with respect to the kernel: XLA's (Winograd's form of it, 16 products over
+    the blocks, was slower on CPU; see the module docstring)."""
+    kernel = jax.ShapeDtypeStruct((3, 3, x.shape[-1], cotangent.shape[-1]), x.dtype)
+    return jax.linear_transpose(lambda kernel: xla_conv3x3(x, kernel), kernel)(cotangent)[0]
+
+
 @jax.custom_vjp
 def conv3x3(x: jax.Array, kernel: jax.Array) -> jax.Array:
-    """A padded 3x3 stride-1 convolution: Winograd's when evaluated, XLA's own (forward and
-    backward) when differentiated."""
+    """A padded 3x3 stride-1 convolution through Winograd's algorithm, forward and for the
+    input's gradient; the kernel's gradient is XLA's."""
     return winograd_conv3x3(x, kernel)
 
 
+def _conv3x3_forward(x, kernel):
+    return winograd_conv3x3(x, kernel), (x, kernel)
+
+
 def _conv3x3_backward(residuals, cotangent):
-    return jax.vjp(_direct, *residuals)[1](cotangent)
+    x, kernel = residuals
+    return input_gradient(cotangent, kernel), kernel_gradient(x, cotangent)
 
 
-conv3x3.defvjp(lambda x, kernel: (_direct(x, kernel), (x, kernel)), _conv3x3_backward)
+conv3x3.defvjp(_conv3x3_forward, _conv3x3_backward)
 
 
 @jax.custom_vjp
 def conv3x3_prepared(x: jax.Array, kernel: jax.Array, transformed: jax.Array) -> jax.Array:
     """:func:`conv3x3` with the kernel's :func:`transformed_kernel` made beforehand (an
     inference network's, once at load: ``jaxcal.models.prepare_for_inference``). Differentiated,
-    it is XLA's convolution of ``kernel`` and ignores ``transformed``."""
+    its gradients are :func:`conv3x3`'s, from ``kernel``; ``transformed`` gets none."""
     return winograd_conv3x3(x, kernel, transformed)
 
 
@@ -139,15 +214,19 @@ def _prepared_backward(residuals, cotangent):
 
 
 conv3x3_prepared.defvjp(
-    lambda x, kernel, transformed: (_direct(x, kernel), (x, kernel, transformed)),
+    lambda x, kernel, transformed: (
+        winograd_conv3x3(x, kernel, transformed),
+        (x, kernel, transformed),
+    ),
     _prepared_backward,
 )
 
 
 def output_blocks(shape) -> int:
-    """The 2x2 output blocks of a padded 3x3 stride-1 convolution of an NHWC ``shape``."""
-    n, h, w = shape[:3]
-    return n * -(-h // 2) * -(-w // 2)
+    """The output blocks (``BLOCK`` x ``BLOCK``) of a padded 3x3 stride-1 convolution of an
+    NHWC ``shape``."""
+    tiles_h, tiles_w = _tile_grid(*shape[1:3])
+    return shape[0] * tiles_h * tiles_w
 
 
 def applies(

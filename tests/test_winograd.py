@@ -39,31 +39,49 @@ def test_a_kernel_of_the_wrong_shape_is_refused():
         winograd.winograd_conv3x3(jnp.zeros((1, 4, 4, 3)), jnp.zeros((3, 3, 2, 4)))
 
 
-def test_a_differentiated_convolution_is_xla_s_own():
-    """Training is unchanged: the gradients are those of lax's convolution, to every bit."""
-    rng = np.random.default_rng(0)
-    x = jnp.asarray(rng.normal(size=(2, 6, 10, 4)), jnp.float32)
-    kernel = jnp.asarray(rng.normal(size=(3, 3, 4, 5)), jnp.float32)
-    probe = jnp.asarray(rng.normal(size=(2, 6, 10, 5)), jnp.float32)
+def _numpy_gradients(x: np.ndarray, kernel: np.ndarray, cotangent: np.ndarray):
+    """The gradients of ``sum(conv(x, kernel) * cotangent)``, tap by tap: each tap's output
+    is the shifted input times its kernel slice."""
+    n, h, w, _ = x.shape
+    padded = np.pad(x.astype(np.float64), ((0, 0), (1, 1), (1, 1), (0, 0)))
+    d_padded = np.zeros_like(padded)
+    d_kernel = np.zeros(kernel.shape)
+    for i in range(3):
+        for j in range(3):
+            window = padded[:, i : i + h, j : j + w]
+            d_kernel[i, j] = np.einsum("nhwc,nhwk->ck", window, cotangent)
+            d_padded[:, i : i + h, j : j + w] += cotangent @ kernel[i, j].T.astype(np.float64)
+    return d_padded[:, 1:-1, 1:-1], d_kernel
 
-    def loss(conv):
-        return jax.jit(jax.grad(lambda x, k: jnp.sum(conv(x, k) * probe) ** 2, (0, 1)))
 
-    ours, xla = loss(winograd.conv3x3)(x, kernel), loss(winograd._direct)(x, kernel)
-    for a, b in zip(ours, xla, strict=True):
-        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+@pytest.mark.parametrize("shape", [(2, 6, 10, 4), (1, 5, 7, 3), (2, 1, 3, 2)])
+def test_a_differentiated_convolution_has_the_direct_gradients(shape):
+    """The input's gradient through Winograd's algorithm, the kernel's through XLA's."""
+    rng = np.random.default_rng(sum(shape))
+    x = rng.normal(size=shape).astype(np.float32)
+    kernel = rng.normal(size=(3, 3, shape[-1], 5)).astype(np.float32)
+    cotangent = rng.normal(size=(*shape[:3], 5)).astype(np.float32)
+    grads = jax.jit(jax.grad(lambda x, k: jnp.sum(winograd.conv3x3(x, k) * cotangent), (0, 1)))
+    ours = grads(x, kernel)
+    for got, expected in zip(ours, _numpy_gradients(x, kernel, cotangent), strict=True):
+        scale = np.abs(expected).max()
+        np.testing.assert_allclose(np.asarray(got), expected, rtol=1e-5, atol=1e-5 * scale)
+    xla = jax.grad(lambda k: jnp.sum(winograd.xla_conv3x3(x, k) * cotangent))(kernel)
+    np.testing.assert_array_equal(np.asarray(ours[1]), np.asarray(xla))
 
 
-def test_applies_to_float32_convolutions_of_128_to_256_channels_on_large_images():
+def test_applies_to_float32_convolutions_of_64_to_256_channels_on_large_images():
     many = winograd.MIN_BLOCKS
-    assert winograd.applies(128, 256, jnp.float32, many)
+    assert winograd.applies(64, 256, jnp.float32, many)
     assert winograd.applies(256, 130, jnp.float32, many)
-    assert not winograd.applies(64, 128, jnp.float32, many)
+    assert not winograd.applies(32, 64, jnp.float32, many)
     assert not winograd.applies(256, 512, jnp.float32, many)
+    assert winograd.applies(256, 512, jnp.float32, many, prepared=True)
     assert not winograd.applies(128, 128, jnp.bfloat16, many)
     assert not winograd.applies(128, 128, jnp.float32, many - 1)
-    # 2x2 blocks, a partial block at an odd edge counting whole.
-    assert winograd.output_blocks((2, 5, 8, 3)) == 2 * 3 * 4
+    # 4x4 blocks, a partial block at a ragged edge counting whole.
+    assert winograd.BLOCK == 4
+    assert winograd.output_blocks((2, 5, 8, 3)) == 2 * 2 * 2
 
 
 def _convolutions_in(fun, *args) -> int:
@@ -71,22 +89,29 @@ def _convolutions_in(fun, *args) -> int:
 
 
 def test_the_model_s_convolutions_take_it_where_it_applies():
-    x = jax.random.normal(jax.random.key(0), (1, 32, 32, 128))  # 256 output blocks
+    x = jax.random.normal(jax.random.key(0), (1, 64, 48, 128))  # 16 x 12 = 192 output blocks
+    assert winograd.output_blocks(x.shape) == winograd.MIN_BLOCKS
 
     def conv(features, strides=1, kernel=3):
         return models._conv(128, features, kernel, strides=strides, dtype=None, rngs=nnx.Rngs(0))
 
     eligible = conv(128)
-    # Evaluated: no convolution left in the program, and the same values as nnx.Conv's.
+    # Evaluated: no convolution left in the program, and the same values as nnx.Conv's (F(4x4,
+    # 3x3) rounds to about 4e-5 of the output's scale over 128 channels).
     assert _convolutions_in(eligible, x) == 0
+    expected = np.asarray(nnx.Conv.__call__(eligible, x))
     np.testing.assert_allclose(
-        np.asarray(eligible(x)), np.asarray(nnx.Conv.__call__(eligible, x)), rtol=1e-5, atol=1e-5
+        np.asarray(eligible(x)), expected, rtol=0, atol=1e-4 * np.abs(expected).max()
     )
-    # Differentiated: XLA's convolution, forward and backward.
-    assert _convolutions_in(jax.grad(lambda x: jnp.sum(eligible(x) ** 2)), x) >= 2
-    for other in (conv(64), conv(128, strides=2), conv(128, kernel=1)):
+    # Differentiated: the input's gradient through Winograd's algorithm too, the kernel's
+    # gradient XLA's convolution.
+    assert _convolutions_in(jax.grad(lambda x: jnp.sum(eligible(x) ** 2)), x) == 0
+    graphdef, params = nnx.split(eligible)
+    kernel_gradient = jax.grad(lambda p, x: jnp.sum(nnx.merge(graphdef, p)(x) ** 2))
+    assert _convolutions_in(kernel_gradient, params, x) == 1
+    for other in (conv(512), conv(128, strides=2), conv(128, kernel=1)):
         assert _convolutions_in(other, x) == 1
-    assert _convolutions_in(eligible, x[:, :30]) == 1  # 240 blocks: too few
+    assert _convolutions_in(eligible, x[:, :60]) == 1  # 180 blocks: too few
 
 
 def test_the_network_predicts_the_same_through_either_convolution(monkeypatch):
@@ -110,20 +135,20 @@ def test_a_kernel_transformed_beforehand_gives_the_same_convolution():
     got = np.asarray(jax.jit(winograd.conv3x3_prepared)(x, kernel, transformed))
     expected = _direct_numpy(x, kernel)
     np.testing.assert_allclose(got, expected, rtol=1e-5, atol=1e-5 * np.abs(expected).max())
-    with pytest.raises(ValueError, match=r"transformed kernel must be \(16, 6, 4\)"):
+    with pytest.raises(ValueError, match=r"transformed kernel must be \(36, 6, 4\)"):
         winograd.winograd_conv3x3(x, kernel, transformed[:, :5])
-    # Differentiated: lax's gradients of the kernel, nothing for its transform.
+    # Differentiated: conv3x3's gradients, from the kernel; nothing for its transform.
     probe = rng.normal(size=(2, 5, 7, 4)).astype(np.float32)
     grads = jax.grad(lambda *a: jnp.sum(winograd.conv3x3_prepared(*a) * probe), (0, 1, 2))
-    xla = jax.grad(lambda x, k: jnp.sum(winograd._direct(x, k) * probe), (0, 1))(x, kernel)
+    plain = jax.grad(lambda x, k: jnp.sum(winograd.conv3x3(x, k) * probe), (0, 1))(x, kernel)
     ours = grads(x, kernel, transformed)
-    for a, b in zip(ours[:2], xla, strict=True):
+    for a, b in zip(ours[:2], plain, strict=True):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
     assert not np.any(np.asarray(ours[2]))
 
 
 def test_a_prepared_network_predicts_the_same_and_keeps_its_parameters(monkeypatch):
-    """prepare_for_inference transforms the eligible kernels once (layers of 128-512 channels
+    """prepare_for_inference transforms the eligible kernels once (layers of 64-512 channels
     here), the prepared network runs them through Winograd's algorithm and predicts what the
     plain one does, and its parameters are untouched."""
     monkeypatch.setattr(winograd, "MIN_PREPARED_BLOCKS", 1)  # a small input: every block counts
@@ -150,7 +175,7 @@ def test_a_prepared_network_predicts_the_same_and_keeps_its_parameters(monkeypat
         np.testing.assert_allclose(
             np.asarray(module.transformed_kernel[...]),
             np.einsum("ai,ijck,bj->abck", winograd._G, module.kernel[...], winograd._G).reshape(
-                16, module.in_features, module.out_features
+                winograd.POINTS, module.in_features, module.out_features
             ),
             rtol=1e-5,
             atol=1e-6,
