@@ -241,7 +241,7 @@ JAX_VARIANTS = {
     # as jaxcal, every convolution through XLA's own (jaxcal.winograd off).
     "jaxcal-no-winograd": Variant("float32", compilation.compiler_options(), True, "off"),
     # as jaxcal, the kernels Winograd's algorithm evaluates transformed at every call, and in
-    # its first range only (128-256 channels, MIN_BLOCKS), as before prepare_for_inference.
+    # its per-call range only (MIN_FEATURES-MAX_FEATURES, MIN_BLOCKS).
     "jaxcal-unprepared": Variant("float32", compilation.compiler_options(), True, "per-call"),
     # as jaxcal, the training step through XLA's convolution forward and backward (Winograd's
     # algorithm where a convolution is evaluated only, as before it took the training step).

@@ -125,11 +125,11 @@ _he_fan_out = variance_scaling(2.0, "fan_out", "normal")
 class Conv(nnx.Conv):
     """``nnx.Conv`` whose input goes through :func:`jaxcal.compilation.weight_gradient_input`
     (on CPU, XLA would otherwise recompute the input's BatchNorm and ReLU inside a slow
-    transpose for the weight gradient). A padded 3x3 stride-1 convolution of 128-256 channels
+    transpose for the weight gradient). A padded 3x3 stride-1 convolution of 64-256 channels
     in float32 on CPU, on a large enough image, runs Winograd's algorithm
     (:mod:`jaxcal.winograd`; differentiated, for the input's gradient too, the kernel's
     gradient being XLA's); after :func:`prepare_for_inference`, with its kernel transformed
-    once, from 128 to 512 channels."""
+    once, from 64 to 512 channels (:data:`jaxcal.winograd.PREPARED_FEATURES`)."""
 
     def __call__(self, inputs: jax.Array) -> jax.Array:
         inputs = compilation.weight_gradient_input(inputs)
@@ -141,7 +141,7 @@ class Conv(nnx.Conv):
         return super().__call__(inputs)
 
     def winograd_shaped(self) -> bool:
-        """A padded 3x3 stride-1 convolution without bias or mask (what Winograd's F(2x2, 3x3)
+        """A padded 3x3 stride-1 convolution without bias or mask (what Winograd's F(4x4, 3x3)
         computes)."""
         return (
             self.kernel_size == (3, 3)

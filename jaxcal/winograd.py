@@ -32,8 +32,8 @@ channels. Against PyTorch (``benchmarks/bench_train.py``; variants ``jaxcal``,
 ``jaxcal-xla-training``, which runs XLA's convolution forward and backward in the training
 step, and ``jaxcal-no-winograd``): see its docstring.
 
-Only the values change, by float32 rounding (about 2e-6 of the output's scale, gradients
-alike).
+Only the values change, by float32 rounding, gradients alike: about 2e-6 of the output's scale
+over 8 channels, 4e-5 over 128 (F(2x2)'s: 2e-7 over 8).
 """
 
 from __future__ import annotations
