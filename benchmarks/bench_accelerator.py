@@ -31,6 +31,7 @@ import time
 
 import jax
 import numpy as np
+from flax import nnx
 
 from jaxcal import train
 from jaxcal.configs import KITTI_HW, PRESETS
@@ -127,8 +128,6 @@ def measure(compute_dtype: str, hw, batch: int, *, rounds: int, steps: int) -> d
     )
 
     def forward(model_state, images):
-        from flax import nnx
-
         model = nnx.merge(graphdef, model_state["params"], model_state["batch_stats"])
         return model(images, train=False)
 

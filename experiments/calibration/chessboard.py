@@ -43,27 +43,40 @@ MIN_VIEWS = 6
 CALIBRATION_FLAGS = ("CALIB_FIX_ASPECT_RATIO", "CALIB_ZERO_TANGENT_DIST")
 
 
+def read_source_files(source: Path, wanted, *, recursive: bool) -> list[tuple[str, bytes]]:
+    """``[(path, bytes), ...]`` of the files of a folder (its own files, or every file below it
+    when ``recursive``; paths in POSIX form) or of a ``.tar.gz`` (member names), read without
+    unpacking the rest, whose path ``wanted(path, in_archive)`` accepts."""
+    if source.is_dir():
+        paths = source.rglob("*") if recursive else source.iterdir()
+        return [
+            (path.as_posix(), path.read_bytes())
+            for path in sorted(paths)
+            if path.is_file() and wanted(path.as_posix(), False)
+        ]
+    if not source.is_file():
+        raise ValueError(f"{source}: no such folder or archive")
+    try:
+        with tarfile.open(source, "r:*") as archive:
+            return [
+                (member.name, archive.extractfile(member).read())
+                for member in archive
+                if member.isfile() and wanted(member.name, True)
+            ]
+    except (tarfile.TarError, OSError, EOFError) as error:
+        raise ValueError(f"{source}: not a readable tar archive ({error})") from None
+
+
 def read_sample_images(source: Path) -> dict[str, list[tuple[str, bytes]]]:
     """``{"left": [(file name, JPEG bytes), ...], "right": [...]}`` in file order, from a folder
     or a ``.tar.gz`` holding ``leftNN.jpg`` / ``rightNN.jpg``."""
+
+    def wanted(path: str, in_archive: bool) -> bool:
+        return bool(FILE_PATTERN.search(path)) and (not in_archive or "samples/data/" in path)
+
     found: dict[str, list[tuple[str, bytes]]] = {camera: [] for camera in CAMERAS}
-    if source.is_dir():
-        for path in sorted(source.iterdir()):
-            match = FILE_PATTERN.search(path.name)
-            if match:
-                found[match.group(1)].append((path.name, path.read_bytes()))
-    elif source.is_file():
-        try:
-            with tarfile.open(source, "r:*") as archive:
-                for member in archive:
-                    match = FILE_PATTERN.search(member.name)
-                    if member.isfile() and match and "samples/data/" in member.name:
-                        data = archive.extractfile(member).read()
-                        found[match.group(1)].append((Path(member.name).name, data))
-        except (tarfile.TarError, OSError, EOFError) as error:
-            raise ValueError(f"{source}: not a readable tar archive ({error})") from None
-    else:
-        raise ValueError(f"{source}: no such folder or archive")
+    for path, data in read_source_files(source, wanted, recursive=False):
+        found[FILE_PATTERN.search(path).group(1)].append((Path(path).name, data))
     for camera in CAMERAS:
         found[camera].sort()
         if len(found[camera]) < MIN_VIEWS:
@@ -73,13 +86,20 @@ def read_sample_images(source: Path) -> dict[str, list[tuple[str, bytes]]]:
     return found
 
 
-def decode_grey(name: str, data: bytes) -> np.ndarray:
+def decode_image(name: str, data: bytes, *, grey: bool) -> np.ndarray:
+    """The image as OpenCV decodes it: ``(H, W)`` grey, or ``(H, W, 3)`` in the file's B, G, R
+    order; a clear error for anything it cannot decode."""
     import cv2
 
-    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_GRAYSCALE)
+    flags = cv2.IMREAD_GRAYSCALE if grey else cv2.IMREAD_COLOR
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
     if image is None:
         raise ValueError(f"{name}: not a decodable image (empty, truncated or corrupt)")
     return image
+
+
+def decode_grey(name: str, data: bytes) -> np.ndarray:
+    return decode_image(name, data, grey=True)
 
 
 def board_corners(grey: np.ndarray) -> np.ndarray | None:

@@ -39,11 +39,11 @@ import argparse
 import json
 import re
 import sys
-import tarfile
 from pathlib import Path
 
 import numpy as np
 
+from experiments.calibration.chessboard import decode_image, read_source_files
 from experiments.calibration.middlebury import calibration_entry, write_calibration
 
 # The files of a kapture sensors folder ``..._bb2_kapture/sensors/``, by their path in it.
@@ -55,23 +55,12 @@ MODELS = {"PINHOLE": 4, "OPENCV": 8}
 def read_sensor_files(source: Path) -> dict[str, bytes]:
     """``{path inside sensors/: bytes}`` of the sample's sensors folder, from a folder holding
     it or a ``.tar.gz`` (kapture's source distribution)."""
-    found: dict[str, bytes] = {}
-    if source.is_dir():
-        for path in sorted(source.rglob("*")):
-            match = SENSORS_PATTERN.search(path.as_posix())
-            if match and path.is_file():
-                found[match.group(1)] = path.read_bytes()
-    elif source.is_file():
-        try:
-            with tarfile.open(source, "r:*") as archive:
-                for member in archive:
-                    match = SENSORS_PATTERN.search(member.name)
-                    if match and member.isfile():
-                        found[match.group(1)] = archive.extractfile(member).read()
-        except (tarfile.TarError, OSError, EOFError) as error:
-            raise ValueError(f"{source}: not a readable tar archive ({error})") from None
-    else:
-        raise ValueError(f"{source}: no such folder or archive")
+    found = {
+        SENSORS_PATTERN.search(path).group(1): data
+        for path, data in read_source_files(
+            source, lambda path, _: bool(SENSORS_PATTERN.search(path)), recursive=True
+        )
+    }
     for name in ("sensors.txt", "records_camera.txt"):
         if name not in found:
             raise ValueError(f"{source}: no ..._bb2_kapture/sensors/{name} (kapture's UTBM sample)")
@@ -129,16 +118,6 @@ def parse_records(text: str, name: str = "records_camera.txt") -> list[tuple[str
     if not records:
         raise ValueError(f"{name}: no images")
     return records
-
-
-def decode_colour(name: str, data: bytes) -> np.ndarray:
-    """The image as OpenCV decodes it, ``(H, W, 3)`` uint8 in the JPEG's B, G, R order."""
-    import cv2
-
-    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-    if image is None:
-        raise ValueError(f"{name}: not a decodable image (empty, truncated or corrupt)")
-    return image
 
 
 def division_fit(calibration: dict):
@@ -200,7 +179,7 @@ def read_photo(files: dict[str, bytes], calibrations: dict, sensor: str, image_p
     data = files.get(f"records_data/{image_path}")
     if data is None:
         raise ValueError(f"records_data/{image_path}: missing (listed in records_camera.txt)")
-    image = decode_colour(image_path, data)
+    image = decode_image(image_path, data, grey=False)
     height, width = calibrations[sensor]["hw"]
     if image.shape[:2] != (height, width):
         raise ValueError(
