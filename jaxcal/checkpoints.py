@@ -21,6 +21,12 @@ An ensemble file (``export_ensemble``) holds several such models in one ``.safet
 member's ``{"config", "step"}``. :func:`load_models_for_inference` reads either kind;
 :func:`jaxcal.load_predictor` averages an ensemble's members (:class:`jaxcal.inference.
 EnsemblePredictor`).
+
+A weight average (``export_weight_average``) is one model again: the weighted mean of the arrays
+of models that share an architecture, in practice a network and its own fine-tune (the
+fine-tune's gains kept in part, the forgetting undone in part; Wortsman et al., "Robust
+fine-tuning of zero-shot models", CVPR 2022). Its config is the last model's, with the members'
+weights and steps under ``weight_average``.
 """
 
 from __future__ import annotations
@@ -283,6 +289,67 @@ def export_ensemble(src_paths, out_path, *, dtype: str = "bfloat16") -> pathlib.
     return out_path
 
 
+# What a model file's predictions depend on: members of a weight average must agree on all of it.
+_INFERENCE_KEYS = (
+    "model",
+    "width",
+    "stage_sizes",
+    "head_features",
+    "ranges",
+    "distortion_target",
+    "image_hw",
+    "input_blur",
+    "synthesis_ranges",
+)
+
+
+def _checked_weights(weights, count: int) -> np.ndarray:
+    weights = np.full(count, 1.0 / count) if weights is None else np.asarray(weights, float)
+    if weights.shape != (count,):
+        raise ValueError(f"{count} models need {count} weights, got {weights.tolist()}")
+    if not np.all(np.isfinite(weights)) or np.any(weights < 0) or weights.sum() <= 0:
+        raise ValueError(f"weights must be >= 0 with a positive sum, got {weights.tolist()}")
+    return weights / weights.sum()
+
+
+def export_weight_average(
+    src_paths, out_path, *, weights=None, dtype: str = "bfloat16"
+) -> pathlib.Path:
+    """Write the weighted mean of the models of ``src_paths`` (two or more, anything
+    :func:`load_model_for_inference` reads, one architecture and input) to one ``.safetensors``
+    model file in ``dtype``. ``weights`` default to equal; they are normalized to sum to 1.
+    Batch-norm statistics are averaged like the parameters. Returns the written path."""
+    from safetensors.numpy import save_file
+
+    _check_export_dtype(dtype)
+    if len(src_paths) < 2:
+        raise ValueError(f"a weight average needs at least two models, got {len(src_paths)}")
+    weights = _checked_weights(weights, len(src_paths))
+    total, configs = None, []
+    for src, weight in zip(src_paths, weights, strict=True):
+        model, config = load_model_for_inference(src)
+        differing = [k for k in _INFERENCE_KEYS if configs and config.get(k) != configs[0].get(k)]
+        if differing:
+            raise ValueError(f"{src} differs from {src_paths[0]} in {', '.join(differing)}")
+        configs.append(config)
+        tensors = _stored_tensors(model, "float32")
+        scaled = {name: weight * value.astype(np.float64) for name, value in tensors.items()}
+        total = scaled if total is None else {k: total[k] + scaled[k] for k in total}
+    config = dict(configs[-1])
+    config["weight_average"] = [
+        {"source": pathlib.Path(src).name, "weight": float(w), "step": training_step(src)}
+        for src, w in zip(src_paths, weights, strict=True)
+    ]
+    stored = {
+        k: np.asarray(v.astype(np.float32), dtype=_EXPORT_DTYPES[dtype]) for k, v in total.items()
+    }
+    out_path = pathlib.Path(out_path)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    metadata = {"format": EXPORT_FORMAT, "version": str(VERSION), "config": json.dumps(config)}
+    save_file(stored, str(out_path), metadata=metadata)
+    return out_path
+
+
 def load_models_for_inference(path) -> list[tuple[nnx.Module, dict]]:
     """``[(model, config), ...]``: the members of an ensemble file, or the one model of anything
     else :func:`load_model_for_inference` reads."""
@@ -382,7 +449,8 @@ def _path_name(key_path) -> str:
 
 def main(argv=None) -> int:
     """``python -m jaxcal.checkpoints export SRC OUT.safetensors [--dtype D]``, or
-    ``ensemble OUT.safetensors SRC SRC... [--dtype D]``."""
+    ``ensemble OUT.safetensors SRC SRC... [--dtype D]``, or
+    ``average OUT.safetensors SRC SRC... [--weights W W...] [--dtype D]``."""
     import argparse
     import sys
 
@@ -402,9 +470,18 @@ def main(argv=None) -> int:
     ensemble.add_argument("out", help="the .safetensors file to write")
     ensemble.add_argument("src", nargs="+", help="training workdirs, checkpoints or model files")
     ensemble.add_argument("--dtype", default="bfloat16", choices=sorted(_EXPORT_DTYPES))
+    average = commands.add_parser(
+        "average", help="two or more checkpoints of one network -> their weighted mean, one model"
+    )
+    average.add_argument("out", help="the .safetensors file to write")
+    average.add_argument("src", nargs="+", help="training workdirs, checkpoints or model files")
+    average.add_argument("--weights", type=float, nargs="+", help="one per model (default equal)")
+    average.add_argument("--dtype", default="bfloat16", choices=sorted(_EXPORT_DTYPES))
     args = parser.parse_args(argv)
     try:
-        if args.command == "ensemble":
+        if args.command == "average":
+            out = export_weight_average(args.src, args.out, weights=args.weights, dtype=args.dtype)
+        elif args.command == "ensemble":
             out = export_ensemble(args.src, args.out, dtype=args.dtype)
         else:
             out = export_safetensors(args.src, args.out, dtype=args.dtype)

@@ -249,3 +249,62 @@ def test_broken_ensemble_files_are_clear_errors(tmp_path):
     save_file({"member0/w": np.ones(3, np.float32)}, str(thin), metadata=meta)
     with pytest.raises(checkpoints.CheckpointError, match="member 0 does not match its config"):
         checkpoints.load_models_for_inference(thin)
+
+
+def test_weight_average_is_the_weighted_mean_of_the_arrays(tmp_path, capsys):
+    states = [_model_state(seed) for seed in (0, 1)]
+    for index, (_, state) in enumerate(states):
+        _save(tmp_path / f"run{index}" / "checkpoints", 3 + index, state)
+    sources = [str(tmp_path / "run0"), str(tmp_path / "run1")]
+    out = tmp_path / "average.safetensors"
+    argv = ["average", str(out), *sources, "--weights", "1", "3", "--dtype", "float32"]
+    assert checkpoints.main(argv) == 0
+    model, config = checkpoints.load_model_for_inference(out)
+    assert [m["weight"] for m in config["weight_average"]] == [0.25, 0.75]
+    assert [m["step"] for m in config["weight_average"]] == [3, 4]
+    assert {k: v for k, v in config.items() if k != "weight_average"} == json.loads(
+        json.dumps(CONFIG)
+    )
+    graphdef, first = states[0]
+    expected = jax.tree.map(
+        lambda a, b: (0.25 * np.asarray(a, np.float64) + 0.75 * np.asarray(b, np.float64)).astype(
+            np.float32
+        ),
+        first,
+        states[1][1],
+    )
+    _assert_trees_equal(checkpoints.split_model(model)[1], expected)
+    # A model averaged with itself is itself, prediction for prediction.
+    again = checkpoints.export_weight_average(
+        [sources[0]] * 2, tmp_path / "self.safetensors", dtype="float32"
+    )
+    itself, _ = checkpoints.load_model_for_inference(again)
+    original = _predict(checkpoints.merge_model(graphdef, first))
+    for key, value in _predict(itself).items():
+        np.testing.assert_array_equal(value, original[key])
+
+
+def test_weight_average_refuses_other_networks_and_bad_weights(tmp_path, capsys):
+    _, state = _model_state()
+    _save(tmp_path / "run" / "checkpoints", 1, state)
+    run = str(tmp_path / "run")
+    blurred_config = dict(CONFIG, input_blur=0.7)
+    other = checkpoints.create_model_from_config(blurred_config, rngs=nnx.Rngs(0))
+    tensors = checkpoints._stored_tensors(other, "float32")
+    from safetensors.numpy import save_file
+
+    meta = {
+        "format": checkpoints.EXPORT_FORMAT,
+        "version": "1",
+        "config": json.dumps(blurred_config),
+    }
+    save_file(tensors, str(tmp_path / "blurred.safetensors"), metadata=meta)
+    out = str(tmp_path / "average.safetensors")
+    assert checkpoints.main(["average", out, run, str(tmp_path / "blurred.safetensors")]) == 2
+    assert "differs from" in (err := capsys.readouterr().err) and "input_blur" in err
+    assert checkpoints.main(["average", out, run, run, "--weights", "1"]) == 2
+    assert "2 models need 2 weights" in capsys.readouterr().err
+    assert checkpoints.main(["average", out, run, run, "--weights", "-1", "2"]) == 2
+    assert "weights must be >= 0" in capsys.readouterr().err
+    assert checkpoints.main(["average", out, run]) == 2
+    assert "at least two models" in capsys.readouterr().err
