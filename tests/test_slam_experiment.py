@@ -400,6 +400,33 @@ def test_probe_spread_is_the_median_and_its_relative_error():
     assert summary["f"]["median_relative_error"] == pytest.approx(0.02 / 0.58)
     assert summary["lam"]["median_relative_error"] == pytest.approx(0.01 / 0.39)
     assert summary["f"]["p10"] == pytest.approx(0.52) and summary["f"]["p90"] == pytest.approx(0.68)
+    assert summary["f"]["median_signed_error"] == pytest.approx(0.02 / 0.58)
+    assert summary["lam"]["median_signed_error"] == pytest.approx(-0.01 / 0.39)
+
+
+def test_probe_interval_collapses_on_a_constant_drive_and_widens_with_runs():
+    truth = Camera(0.5, 0.5, 0.5, -0.4)
+    constant = np.tile([0.6, 0.5, 0.5, -0.4], (40, 1))
+    summary = camera_probe.spread(constant, truth)["f"]
+    low, high = summary["median_signed_error_p5"], summary["median_signed_error_p95"]
+    assert low == pytest.approx(0.2) and high == pytest.approx(0.2)
+    # The same 100 readings, once in long runs (a drive whose street changes slowly) and once
+    # shuffled: blocks of consecutive frames keep the runs, so the interval is wider for them,
+    # and both intervals hold the sample median's error.
+    readings = np.sort(np.random.default_rng(0).normal(0.6, 0.1, 100))
+    shuffled = np.random.default_rng(1).permutation(readings)
+    widths = []
+    for f in (readings, shuffled):
+        rows = np.column_stack([f, np.full(100, 0.5), np.full(100, 0.5), np.full(100, -0.4)])
+        summary = camera_probe.spread(rows, truth)["f"]
+        low, high = summary["median_signed_error_p5"], summary["median_signed_error_p95"]
+        assert low <= summary["median_signed_error"] <= high
+        widths.append(high - low)
+    assert widths[0] > 2 * widths[1]
+    # Resamples are made of whole runs of consecutive readings.
+    medians = camera_probe.block_bootstrap_medians(np.arange(25.0), block=5)
+    assert medians.shape == (camera_probe.BOOTSTRAP_RESAMPLES,)
+    assert np.all((medians >= 2) & (medians <= 22))
 
 
 def test_probe_sees_other_scenes_through_the_drive_camera(tmp_path, monkeypatch):

@@ -10,7 +10,8 @@ heights, so the median over frames cannot average it out); if (b) is off by as m
 is what the network gets wrong (e.g. an ``f`` at the edge of its training range).
 
 Writes ``results.json`` and ``table.md`` (per network and image set: median and 10th-90th
-percentiles of ``f`` and ``lam``, and the median's relative error) to ``--out``.
+percentiles of ``f`` and ``lam``, the median's relative error, and a 90 % moving-block bootstrap
+interval of its signed error) to ``--out``.
 """
 
 from __future__ import annotations
@@ -32,6 +33,24 @@ DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "camera_probe"
 # drive's seed (82) is not among.
 OTHER_SCENES = 50
 PROBED = ("f", "lam")
+# Consecutive frames of a drive see the same stretch of street, so the frames are resampled in
+# runs of this many (a moving-block bootstrap) for the median's interval; resampling frames one
+# by one would treat them as independent and give too narrow an interval.
+BOOTSTRAP_BLOCK = 10
+BOOTSTRAP_RESAMPLES = 2000
+
+
+def block_bootstrap_medians(values: np.ndarray, *, block: int = BOOTSTRAP_BLOCK, seed: int = 0):
+    """Medians of ``BOOTSTRAP_RESAMPLES`` moving-block resamples of the sequence ``values``
+    (each resample: random runs of ``block`` consecutive values, joined and cut to its length)."""
+    values = np.asarray(values, np.float64)
+    n = len(values)
+    block = max(1, min(block, n))
+    starts = np.random.default_rng(seed).integers(
+        0, n - block + 1, size=(BOOTSTRAP_RESAMPLES, -(-n // block))
+    )
+    index = (starts[..., None] + np.arange(block)).reshape(BOOTSTRAP_RESAMPLES, -1)[:, :n]
+    return np.median(values[index], axis=1)
 
 
 def other_scene_frames(camera, hw, n_views: int, *, render_scale: int = 1, cache_dir=None):
@@ -61,18 +80,24 @@ def other_scene_frames(camera, hw, n_views: int, *, render_scale: int = 1, cache
 
 
 def spread(rows: np.ndarray, truth) -> dict:
-    """Per probed parameter: median, 10th and 90th percentiles over the images, and the
-    median's relative error ``|median - true| / |true|``."""
+    """Per probed parameter: median, 10th and 90th percentiles over the images, the median's
+    relative error ``|median - true| / |true|``, its signed error ``(median - true) / |true|``
+    and that signed error's 90 % block-bootstrap interval (``_p5`` to ``_p95``; images taken in
+    their order)."""
     columns = dict(zip(("f", "cx", "cy", "lam"), rows.T, strict=True))
     summary = {}
     for name in PROBED:
         values, true = columns[name], float(getattr(truth, name))
         median = float(np.median(values))
+        resampled = (block_bootstrap_medians(values) - true) / abs(true) if true else [math.nan]
         summary[name] = {
             "median": median,
             "p10": float(np.percentile(values, 10)),
             "p90": float(np.percentile(values, 90)),
             "median_relative_error": abs(median - true) / abs(true) if true else math.nan,
+            "median_signed_error": (median - true) / abs(true) if true else math.nan,
+            "median_signed_error_p5": float(np.percentile(resampled, 5)),
+            "median_signed_error_p95": float(np.percentile(resampled, 95)),
         }
     return summary
 
@@ -114,18 +139,19 @@ def markdown_table(results: dict) -> str:
         f"the drive's first {results['drive']['frames']} frames against "
         f"{results['other_scenes']['views']} views of other test scenes through the same camera.",
         "",
-        "| network | images | f median (p10 to p90) | f error "
-        "| lam median (p10 to p90) | lam error |",
-        "| --- | --- | --- | --- | --- | --- |",
+        "| network | images | f median (p10 to p90) | f error | signed, 90 % interval "
+        "| lam median (p10 to p90) | lam error | signed, 90 % interval |",
+        "| --- | --- | --- | --- | --- | --- | --- | --- |",
     ]
     for name, row in results["networks"].items():
         if "reason" in row:
-            lines.append(f"| {name} | n/a: {row['reason']} | | | | |")
+            lines.append(f"| {name} | n/a: {row['reason']} | | | | | | |")
             continue
         for key in ("drive", "other_scenes"):
             cells = [
                 f"{s['median']:.3f} ({s['p10']:.3f} to {s['p90']:.3f}) "
-                f"| {s['median_relative_error']:.3f}"
+                f"| {s['median_relative_error']:.3f} | {s['median_signed_error']:+.3f} "
+                f"({s['median_signed_error_p5']:+.3f} to {s['median_signed_error_p95']:+.3f})"
                 for s in (row[key][p] for p in PROBED)
             ]
             lines.append(f"| {name} | {key.replace('_', ' ')} | " + " | ".join(cells) + " |")
