@@ -243,36 +243,38 @@ def _check_export_dtype(dtype: str) -> None:
 def _stored_tensors(model, dtype: str) -> dict[str, np.ndarray]:
     """Every array of ``model``'s state under its ``/``-joined name, in ``dtype``."""
     _, state = split_model(model)
-    return {
-        name: np.asarray(np.asarray(value), dtype=_EXPORT_DTYPES[dtype])
-        for name, value in _flatten(state).items()
-    }
+    return {name: _as_stored(value, dtype) for name, value in _flatten(state).items()}
+
+
+def _as_stored(value, dtype: str) -> np.ndarray:
+    return np.asarray(np.asarray(value), dtype=_EXPORT_DTYPES[dtype])
+
+
+def _write_model_file(tensors: dict, out_path, **metadata: str) -> pathlib.Path:
+    """``tensors`` to the jaxcal model file ``out_path``, ``metadata`` beside the format's own."""
+    from safetensors.numpy import save_file
+
+    out_path = pathlib.Path(out_path)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    header = {"format": EXPORT_FORMAT, "version": str(VERSION)} | metadata
+    save_file(tensors, str(out_path), metadata=header)
+    return out_path
 
 
 def export_safetensors(src_path, out_path, *, dtype: str = "bfloat16") -> pathlib.Path:
     """Write the model of ``src_path`` (anything :func:`load_model_for_inference` reads) to one
     ``.safetensors`` file in ``dtype`` (bfloat16 | float16 | float32), the config JSON and the
     training step (:func:`training_step`) in its metadata. Returns the written path."""
-    from safetensors.numpy import save_file
-
     _check_export_dtype(dtype)
     model, config = load_model_for_inference(src_path)
     step = training_step(src_path)
-    tensors = _stored_tensors(model, dtype)
-    out_path = pathlib.Path(out_path)
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    metadata = {"format": EXPORT_FORMAT, "version": str(VERSION), "config": json.dumps(config)}
-    if step is not None:
-        metadata["step"] = str(step)
-    save_file(tensors, str(out_path), metadata=metadata)
-    return out_path
+    metadata = {"config": json.dumps(config)} | ({} if step is None else {"step": str(step)})
+    return _write_model_file(_stored_tensors(model, dtype), out_path, **metadata)
 
 
 def export_ensemble(src_paths, out_path, *, dtype: str = "bfloat16") -> pathlib.Path:
     """Write the models of ``src_paths`` (two or more, anything :func:`load_model_for_inference`
     reads) to one ``.safetensors`` ensemble file in ``dtype``. Returns the written path."""
-    from safetensors.numpy import save_file
-
     _check_export_dtype(dtype)
     if len(src_paths) < 2:
         raise ValueError(f"an ensemble needs at least two models, got {len(src_paths)}")
@@ -282,11 +284,7 @@ def export_ensemble(src_paths, out_path, *, dtype: str = "bfloat16") -> pathlib.
         for name, value in _stored_tensors(model, dtype).items():
             tensors[f"member{index}/{name}"] = value
         members.append({"config": config, "step": training_step(src)})
-    out_path = pathlib.Path(out_path)
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    metadata = {"format": EXPORT_FORMAT, "version": str(VERSION), "members": json.dumps(members)}
-    save_file(tensors, str(out_path), metadata=metadata)
-    return out_path
+    return _write_model_file(tensors, out_path, members=json.dumps(members))
 
 
 # What a model file's predictions depend on: members of a weight average must agree on all of it.
@@ -319,8 +317,6 @@ def export_weight_average(
     :func:`load_model_for_inference` reads, one architecture and input) to one ``.safetensors``
     model file in ``dtype``. ``weights`` default to equal; they are normalized to sum to 1.
     Batch-norm statistics are averaged like the parameters. Returns the written path."""
-    from safetensors.numpy import save_file
-
     _check_export_dtype(dtype)
     if len(src_paths) < 2:
         raise ValueError(f"a weight average needs at least two models, got {len(src_paths)}")
@@ -340,14 +336,8 @@ def export_weight_average(
         {"source": pathlib.Path(src).name, "weight": float(w), "step": training_step(src)}
         for src, w in zip(src_paths, weights, strict=True)
     ]
-    stored = {
-        k: np.asarray(v.astype(np.float32), dtype=_EXPORT_DTYPES[dtype]) for k, v in total.items()
-    }
-    out_path = pathlib.Path(out_path)
-    out_path.parent.mkdir(parents=True, exist_ok=True)
-    metadata = {"format": EXPORT_FORMAT, "version": str(VERSION), "config": json.dumps(config)}
-    save_file(stored, str(out_path), metadata=metadata)
-    return out_path
+    stored = {name: _as_stored(value.astype(np.float32), dtype) for name, value in total.items()}
+    return _write_model_file(stored, out_path, config=json.dumps(config))
 
 
 def load_models_for_inference(path) -> list[tuple[nnx.Module, dict]]:
@@ -464,19 +454,18 @@ def main(argv=None) -> int:
     export.add_argument("src", help="training workdir, orbax checkpoint directory or step")
     export.add_argument("out", help="the .safetensors file to write")
     export.add_argument("--dtype", default="bfloat16", choices=sorted(_EXPORT_DTYPES))
-    ensemble = commands.add_parser(
-        "ensemble", help="two or more checkpoints -> one .safetensors ensemble (averaged)"
-    )
-    ensemble.add_argument("out", help="the .safetensors file to write")
-    ensemble.add_argument("src", nargs="+", help="training workdirs, checkpoints or model files")
-    ensemble.add_argument("--dtype", default="bfloat16", choices=sorted(_EXPORT_DTYPES))
-    average = commands.add_parser(
-        "average", help="two or more checkpoints of one network -> their weighted mean, one model"
-    )
-    average.add_argument("out", help="the .safetensors file to write")
-    average.add_argument("src", nargs="+", help="training workdirs, checkpoints or model files")
-    average.add_argument("--weights", type=float, nargs="+", help="one per model (default equal)")
-    average.add_argument("--dtype", default="bfloat16", choices=sorted(_EXPORT_DTYPES))
+    for name, help_text in (
+        ("ensemble", "two or more checkpoints -> one .safetensors ensemble (averaged)"),
+        ("average", "two or more checkpoints of one network -> their weighted mean, one model"),
+    ):
+        many = commands.add_parser(name, help=help_text)
+        many.add_argument("out", help="the .safetensors file to write")
+        many.add_argument("src", nargs="+", help="training workdirs, checkpoints or model files")
+        many.add_argument("--dtype", default="bfloat16", choices=sorted(_EXPORT_DTYPES))
+        if name == "average":
+            many.add_argument(
+                "--weights", type=float, nargs="+", help="one per model (default equal)"
+            )
     args = parser.parse_args(argv)
     try:
         if args.command == "average":

@@ -54,6 +54,13 @@ def _save(directory, step, model_state, *, loader=None):
     return opt_state
 
 
+def _assert_same_predictions(model, graphdef, reference_state):
+    """``model`` predicts exactly what the network ``graphdef`` with ``reference_state`` does."""
+    expected = _predict(checkpoints.merge_model(graphdef, reference_state))
+    for key, value in _predict(model).items():
+        np.testing.assert_array_equal(value, expected[key])
+
+
 def _assert_trees_equal(a, b):
     assert jax.tree.structure(a) == jax.tree.structure(b)
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
@@ -77,7 +84,6 @@ def test_save_restore_round_trip(tmp_path):
 
 def test_load_for_inference_from_workdir_manager_and_step(tmp_path):
     graphdef, model_state = _model_state()
-    expected = _predict(checkpoints.merge_model(graphdef, model_state))
     _save(tmp_path / "run" / "checkpoints", 3, model_state)
     for path in (
         tmp_path / "run",
@@ -86,8 +92,7 @@ def test_load_for_inference_from_workdir_manager_and_step(tmp_path):
     ):
         model, config = checkpoints.load_model_for_inference(path)
         assert config["model"] == "deepsup" and list(config["image_hw"]) == [32, 96]
-        for key, value in _predict(model).items():
-            np.testing.assert_array_equal(value, expected[key])
+        _assert_same_predictions(model, graphdef, model_state)
 
 
 @pytest.mark.parametrize("dtype", ["float32", "bfloat16", "float16"])
@@ -104,9 +109,7 @@ def test_safetensors_export_predicts_what_the_checkpoint_predicts(tmp_path, dtyp
     rounded = jax.tree.map(
         lambda x: np.asarray(x).astype(numpy_dtype[dtype]).astype(np.float32), model_state
     )
-    expected = _predict(checkpoints.merge_model(graphdef, rounded))
-    for key, value in _predict(model).items():
-        np.testing.assert_array_equal(value, expected[key])
+    _assert_same_predictions(model, graphdef, rounded)
     from safetensors import safe_open
 
     with safe_open(str(out), "np") as handle:
@@ -188,9 +191,7 @@ def test_kill_during_save_leaves_the_previous_checkpoint(tmp_path):
     manager = checkpoints.open_manager(tmp_path / "run" / "checkpoints", create=False)
     assert manager.latest_step() == 1
     model, _ = checkpoints.load_model_for_inference(tmp_path / "run")
-    expected = _predict(checkpoints.merge_model(graphdef, model_state))
-    for key, value in _predict(model).items():
-        np.testing.assert_array_equal(value, expected[key])
+    _assert_same_predictions(model, graphdef, model_state)
 
 
 def test_export_command_line(tmp_path, capsys):
@@ -218,9 +219,7 @@ def test_ensemble_file_holds_each_member_at_the_stored_precision(tmp_path, capsy
         rounded = jax.tree.map(
             lambda x: np.asarray(x).astype(ml_dtypes.bfloat16).astype(np.float32), state
         )
-        expected = _predict(checkpoints.merge_model(graphdef, rounded))
-        for key, value in _predict(model).items():
-            np.testing.assert_array_equal(value, expected[key])
+        _assert_same_predictions(model, graphdef, rounded)
     # A single model file reads as a list of one; an ensemble is refused where one is expected.
     single = checkpoints.export_safetensors(sources[0], tmp_path / "one.safetensors")
     assert len(checkpoints.load_models_for_inference(single)) == 1
@@ -279,9 +278,7 @@ def test_weight_average_is_the_weighted_mean_of_the_arrays(tmp_path, capsys):
         [sources[0]] * 2, tmp_path / "self.safetensors", dtype="float32"
     )
     itself, _ = checkpoints.load_model_for_inference(again)
-    original = _predict(checkpoints.merge_model(graphdef, first))
-    for key, value in _predict(itself).items():
-        np.testing.assert_array_equal(value, original[key])
+    _assert_same_predictions(itself, graphdef, first)
 
 
 def test_weight_average_refuses_other_networks_and_bad_weights(tmp_path, capsys):

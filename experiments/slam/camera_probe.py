@@ -89,13 +89,14 @@ def spread(rows: np.ndarray, truth) -> dict:
     for name in PROBED:
         values, true = columns[name], float(getattr(truth, name))
         median = float(np.median(values))
+        signed_error = (median - true) / abs(true) if true else math.nan
         resampled = (block_bootstrap_medians(values) - true) / abs(true) if true else [math.nan]
         summary[name] = {
             "median": median,
             "p10": float(np.percentile(values, 10)),
             "p90": float(np.percentile(values, 90)),
-            "median_relative_error": abs(median - true) / abs(true) if true else math.nan,
-            "median_signed_error": (median - true) / abs(true) if true else math.nan,
+            "median_relative_error": abs(signed_error),
+            "median_signed_error": signed_error,
             "median_signed_error_p5": float(np.percentile(resampled, 5)),
             "median_signed_error_p95": float(np.percentile(resampled, 95)),
         }
