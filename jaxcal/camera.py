@@ -191,7 +191,8 @@ class Camera:
         s_d = (xy - centre) / f_px
         s_u = (undistorted - centre) / f_px
         design = (s_u * np.sum(s_d**2, axis=1, keepdims=True)).ravel()
-        lam = float(design @ (s_d - s_u).ravel() / (design @ design))
+        # No distortion is lam = 0 exactly, not the round-off of undistortPoints' iteration.
+        lam = float(design @ (s_d - s_u).ravel() / (design @ design)) if np.any(dist) else 0.0
         height, width = hw
         return cls(f_px / width, centre[0] / width, centre[1] / height, lam)
 

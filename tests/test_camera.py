@@ -126,6 +126,8 @@ def test_from_opencv_recovers_a_division_camera():
     fitted = Camera.from_opencv(K, dist, KITTI_HW)
     assert float(fitted.lam) == pytest.approx(-0.3, rel=0.02)
     assert float(fitted.f) == pytest.approx(0.7)
+    # An undistorted calibration is lam = 0 exactly (a relative lam error is then undefined).
+    assert float(Camera.from_opencv(K, np.zeros(5), KITTI_HW).lam) == 0.0
 
 
 def test_from_opencv_kitti_camera_is_barrel_near_the_paper_value():

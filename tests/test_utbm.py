@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from experiments.calibration import utbm
+from experiments.calibration import kapture, utbm
 from jaxcal.camera import Camera
 from jaxcal.data.folder import FolderSource
 
@@ -119,27 +119,27 @@ def test_disagreement_measures_the_misfit():
     hw = (240, 320)
     K, dist, fit_error = truth.to_opencv(hw)
     calibration = {"hw": hw, "K": K, "dist": dist, "model": "OPENCV"}
-    rms, worst = utbm.division_disagreement(calibration, utbm.division_fit(calibration))
+    rms, worst = kapture.division_disagreement(calibration, kapture.division_fit(calibration))
     assert worst < 3 * fit_error + 0.05 and rms <= worst
-    _, wrong = utbm.division_disagreement(calibration, Camera(0.8, 0.5, 0.5, -0.1))
+    _, wrong = kapture.division_disagreement(calibration, Camera(0.8, 0.5, 0.5, -0.1))
     assert wrong > 5.0
 
 
 def test_parse_errors_name_file_and_line():
     with pytest.raises(ValueError, match=r"sensors.txt:3: camera model 'FISHEYE'"):
-        utbm.parse_cameras("#\n#\nc, c, camera, FISHEYE, 64, 48, 1, 1, 1, 1\n")
+        kapture.parse_cameras("#\n#\nc, c, camera, FISHEYE, 64, 48, 1, 1, 1, 1\n")
     with pytest.raises(ValueError, match=r"sensors.txt:1: OPENCV needs width, height and 8"):
-        utbm.parse_cameras("c, c, camera, OPENCV, 64, 48, 50, 50, 32, 24\n")
+        kapture.parse_cameras("c, c, camera, OPENCV, 64, 48, 50, 50, 32, 24\n")
     with pytest.raises(ValueError, match=r"sensors.txt:1: camera parameters must be numbers"):
-        utbm.parse_cameras("c, c, camera, PINHOLE, 64, 48, fifty, 50, 32, 24\n")
+        kapture.parse_cameras("c, c, camera, PINHOLE, 64, 48, fifty, 50, 32, 24\n")
     with pytest.raises(ValueError, match=r"sensors.txt:1: size and focal lengths must be positive"):
-        utbm.parse_cameras("c, c, camera, PINHOLE, 64, 48, -5, 50, 32, 24\n")
+        kapture.parse_cameras("c, c, camera, PINHOLE, 64, 48, -5, 50, 32, 24\n")
     with pytest.raises(ValueError, match=r"sensors.txt: no camera"):
-        utbm.parse_cameras("# only a comment\nimu, imu, accelerometer\n")
+        kapture.parse_cameras("# only a comment\nimu, imu, accelerometer\n")
     with pytest.raises(ValueError, match=r"records_camera.txt:2: expected 'timestamp, device_id"):
-        utbm.parse_records("# header\n1, bb2_left\n")
+        kapture.parse_records("# header\n1, bb2_left\n")
     with pytest.raises(ValueError, match=r"records_camera.txt: no images"):
-        utbm.parse_records("# header\n")
+        kapture.parse_records("# header\n")
 
 
 def test_bad_sources_name_the_file(tmp_path):

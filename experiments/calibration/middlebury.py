@@ -49,23 +49,49 @@ def photo(name: str) -> np.ndarray:
     return read_image(Path(str(folder / name)))
 
 
-def distorted(image: np.ndarray, K: np.ndarray, lam: float):
+def distorted(image: np.ndarray, K: np.ndarray, lam: float, source_lam: float = 0.0):
     """``(image uint8, Camera)``: ``image`` seen through the division model with ``lam``, the
-    principal point and size kept, at the smallest ``f`` that samples only inside it."""
+    principal point and size kept, at the smallest ``f`` that samples only inside it.
+
+    ``image`` is a photograph through ``K`` with the division distortion ``source_lam`` (0: a
+    pinhole image): each output pixel's ray is projected through that distortion into it, so a
+    mildly distorted photograph gives the same view as its pinhole original would, in one
+    resampling."""
     import jax.numpy as jnp
 
     from jaxcal.camera import Camera
     from jaxcal.synth import min_feasible_focal
-    from jaxcal.warp import distort_image
+    from jaxcal.twoview import distort_points
+    from jaxcal.warp import distortion_map, sample_image_stack
 
     hw = image.shape[:2]
-    cx, cy = K[0, 2] / hw[1], K[1, 2] / hw[0]
+    f_px, cx_px, cy_px = float(K[0, 0]), float(K[0, 2]), float(K[1, 2])
+    cx, cy = cx_px / hw[1], cy_px / hw[0]
+    # Exact for a pinhole source; a distorted one may need a slightly narrower view.
     f = float(min_feasible_focal(K, hw, cx, cy, lam, out_hw=hw))
-    camera = Camera(*(jnp.float32(v) for v in (f, cx, cy, lam)))
-    warped, valid = distort_image(image, K, camera, hw)
-    if not bool(np.all(valid)):
-        raise ValueError(f"lam = {lam}: the warp reaches outside the photograph")
-    return np.asarray(np.clip(np.round(np.asarray(warped) * 255.0), 0, 255), np.uint8), camera
+    for _ in range(40):
+        camera = Camera(*(jnp.float32(v) for v in (f, cx, cy, lam)))
+        x, y, ray_valid = distortion_map(K, camera, hw)
+        x, y, ray_valid = (
+            np.asarray(x, np.float64),
+            np.asarray(y, np.float64),
+            np.asarray(ray_valid),
+        )
+        if source_lam != 0.0:
+            rays = np.stack([(x - cx_px) / f_px, (y - cy_px) / f_px], axis=-1)
+            s_d, root_valid = distort_points(rays.reshape(-1, 2), source_lam)
+            x, y = np.moveaxis(s_d.reshape(rays.shape) * f_px + (cx_px, cy_px), -1, 0)
+            ray_valid = ray_valid & root_valid.reshape(x.shape)
+        warped, valid = sample_image_stack(image[None], 0, jnp.asarray(x, jnp.float32),
+                                           jnp.asarray(y, jnp.float32))  # fmt: skip
+        if bool(np.all(ray_valid & np.asarray(valid))):
+            return np.asarray(
+                np.clip(np.round(np.asarray(warped) * 255.0), 0, 255), np.uint8
+            ), camera
+        if source_lam == 0.0:
+            break
+        f *= 1.01
+    raise ValueError(f"lam = {lam}: the warp reaches outside the photograph")
 
 
 def calibration_entry(path: str, hw, camera) -> dict:
