@@ -80,6 +80,37 @@ def parse_records(text: str, name: str = "records_camera.txt") -> list[tuple[str
     return records
 
 
+def recorded_image(
+    files: dict[str, bytes],
+    key: str,
+    calibrations: dict,
+    sensor: str,
+    image_path: str,
+    *,
+    records: str = "records_camera.txt",
+    name: str | None = None,
+) -> np.ndarray:
+    """The image ``files[key]`` that ``records`` lists as ``image_path`` of ``sensor``, as
+    OpenCV decodes it (``(H, W, 3)``, the file's B, G, R order), checked against that sensor's
+    calibration in ``calibrations`` (:func:`parse_cameras`). Errors name the file as ``name``
+    (default ``key``)."""
+    from experiments.calibration.chessboard import decode_image
+
+    name = key if name is None else name
+    if sensor not in calibrations:
+        raise ValueError(f"{records}: {image_path}: sensor {sensor!r} has no camera")
+    if key not in files:
+        raise ValueError(f"{name}: missing (listed in {records})")
+    image = decode_image(name, files[key], grey=False)
+    height, width = calibrations[sensor]["hw"]
+    if image.shape[:2] != (height, width):
+        raise ValueError(
+            f"{name}: {image.shape[1]} x {image.shape[0]} pixels, but sensor {sensor!r} is "
+            f"calibrated for {width} x {height}"
+        )
+    return image
+
+
 def division_fit(calibration: dict):
     """The division camera fitted to an OpenCV calibration (:meth:`Camera.from_opencv`)."""
     from jaxcal.camera import Camera

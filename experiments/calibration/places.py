@@ -46,12 +46,13 @@ from pathlib import Path
 
 import numpy as np
 
-from experiments.calibration.chessboard import decode_image, read_source_files
+from experiments.calibration.chessboard import read_source_files
 from experiments.calibration.kapture import (
     camera_report,
     division_fit,
     parse_cameras,
     parse_records,
+    recorded_image,
 )
 from experiments.calibration.middlebury import calibration_entry, distorted, write_calibration
 
@@ -100,8 +101,8 @@ def read_sample_files(source: Path) -> dict[str, bytes]:
 
 
 def place_photos(files: dict[str, bytes], place: str, sensors: str, images: str) -> list[dict]:
-    """``[{"name", "data", "sensor", "calibration"}, ...]`` of one place, each JPEG decoded once
-    to check that it is whole and of its camera's size."""
+    """``[{"name", "data", "image", "sensor", "calibration"}, ...]`` of one place: each JPEG's
+    bytes and its decoding (B, G, R), checked to be whole and of its camera's size."""
     calibrations = parse_cameras(
         files[f"{sensors}/sensors.txt"].decode(errors="replace"), f"{sensors}/sensors.txt"
     )
@@ -110,20 +111,11 @@ def place_photos(files: dict[str, bytes], place: str, sensors: str, images: str)
     for sensor, image_path in parse_records(
         files[records_name].decode(errors="replace"), records_name
     ):
-        if sensor not in calibrations:
-            raise ValueError(f"{records_name}: {image_path}: sensor {sensor!r} has no camera")
-        path = f"{images}/{image_path}"
-        if path not in files:
-            raise ValueError(f"samples/{path}: missing (listed in {records_name})")
-        height, width = calibrations[sensor]["hw"]
-        shape = decode_image(path, files[path], grey=False).shape[:2]
-        if shape != (height, width):
-            raise ValueError(
-                f"samples/{path}: {shape[1]} x {shape[0]} pixels, but sensor {sensor!r} is "
-                f"calibrated for {width} x {height}"
-            )
+        key = f"{images}/{image_path}"
+        image = recorded_image(files, key, calibrations, sensor, image_path,
+                               records=records_name, name=f"samples/{key}")  # fmt: skip
         name = f"{place}_{Path(image_path).stem}{Path(image_path).suffix.lower()}"
-        photos.append({"name": name, "data": files[path], "sensor": sensor,
+        photos.append({"name": name, "data": files[key], "image": image, "sensor": sensor,
                        "calibration": calibrations[sensor]})  # fmt: skip
     return photos
 
@@ -134,11 +126,10 @@ def distorted_views(photo: dict, camera, lams) -> list[tuple[str, np.ndarray, ob
     size kept, the widest ``f`` inside it), its own distortion undone in the same warp."""
     from jaxcal.data.images import fit_to_size
 
-    image = decode_image(photo["name"], photo["data"], grey=False)
-    hw = image.shape[:2]
+    hw = photo["image"].shape[:2]
     scale = min(1.0, MAX_SIDE / max(hw))
     size = (round(hw[0] * scale), round(hw[1] * scale))
-    image, K = fit_to_size(image, np.asarray(camera.K(hw), np.float64), size)
+    image, K = fit_to_size(photo["image"], np.asarray(camera.K(hw), np.float64), size)
     stem = Path(photo["name"]).stem
     views = []
     for lam in lams:
@@ -205,15 +196,15 @@ def breakdown(results: dict) -> dict[str, dict[str, dict]]:
         predictions = np.asarray(row["predictions"], np.float64)
         signed = (predictions[:, 0] - labels[:, 0]) / labels[:, 0]
         lam_abs = np.abs(predictions[:, 3] - labels[:, 3])
-        rows[method] = {
-            place: {
-                "images": int(np.sum(places == place)),
-                "f_signed": float(np.median(signed[places == place])),
-                "f": float(np.median(np.abs(signed[places == place]))),
-                "lam_abs": float(np.median(lam_abs[places == place])),
+        rows[method] = {}
+        for place in dict.fromkeys(places):
+            here = places == place
+            rows[method][place] = {
+                "images": int(np.sum(here)),
+                "f_signed": float(np.median(signed[here])),
+                "f": float(np.median(np.abs(signed[here]))),
+                "lam_abs": float(np.median(lam_abs[here])),
             }
-            for place in dict.fromkeys(places)
-        }
     return rows
 
 

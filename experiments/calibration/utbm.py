@@ -41,12 +41,13 @@ import re
 import sys
 from pathlib import Path
 
-from experiments.calibration.chessboard import decode_image, read_source_files
+from experiments.calibration.chessboard import read_source_files
 from experiments.calibration.kapture import (
     camera_report,
     division_fit,
     parse_cameras,
     parse_records,
+    recorded_image,
 )
 from experiments.calibration.middlebury import calibration_entry, write_calibration
 
@@ -76,18 +77,7 @@ def output_name(sensor: str, image_path: str) -> str:
 def read_photo(files: dict[str, bytes], calibrations: dict, sensor: str, image_path: str):
     """One recorded image of ``files`` (:func:`read_sensor_files`) as ``(H, W, 3)`` uint8 in the
     camera's B, G, R order (for ``cv2.imwrite``), checked against its sensor's calibration."""
-    if sensor not in calibrations:
-        raise ValueError(f"records_camera.txt: {image_path}: sensor {sensor!r} has no camera")
-    data = files.get(f"records_data/{image_path}")
-    if data is None:
-        raise ValueError(f"records_data/{image_path}: missing (listed in records_camera.txt)")
-    image = decode_image(image_path, data, grey=False)
-    height, width = calibrations[sensor]["hw"]
-    if image.shape[:2] != (height, width):
-        raise ValueError(
-            f"{image_path}: {image.shape[1]} x {image.shape[0]} pixels, but sensor {sensor!r} is "
-            f"calibrated for {width} x {height}"
-        )
+    image = recorded_image(files, f"records_data/{image_path}", calibrations, sensor, image_path)
     # The JPEG's R is the camera's B: OpenCV's B, G, R array of it is the camera's R, G, B;
     # reversed, it is what cv2.imwrite writes in the camera's colours.
     return image[..., ::-1]
