@@ -79,6 +79,11 @@ class TrainConfig:
     # the room of each of the first N training seeds after those (0: none). Streets alone leave
     # a photograph of a room without any view like it.
     indoor_scenes: int = 0
+    # Add one view from above (viewpoint "overlook": 4-60 m over a street, looking down) of
+    # each of the first N training scenes after those (0: none). From the street, whole
+    # buildings fill only a wide view; from above or afar, as in a landmark's photograph, a
+    # narrow one.
+    overlook_scenes: int = 0
     batch_size: int = 40  # synthetic images per step, over all devices and hosts
     variants: int = 1
     synthetic_per_source: int = 10
@@ -121,7 +126,11 @@ class TrainConfig:
 
     def extra_viewpoint_scenes(self, *, nonzero: bool = True) -> list[tuple[str, int]]:
         """``(viewpoint, scenes)`` of the views added after the driving ones, in order."""
-        pairs = [("handheld", self.handheld_scenes), ("indoor", self.indoor_scenes)]
+        pairs = [
+            ("handheld", self.handheld_scenes),
+            ("indoor", self.indoor_scenes),
+            ("overlook", self.overlook_scenes),
+        ]
         return [(name, n) for name, n in pairs if n or not nonzero]
 
     def validate(self) -> TrainConfig:

@@ -397,9 +397,9 @@ def streets_cache_dir() -> pathlib.Path:
 def make_data_source(config: TrainConfig, split: str):
     """``jaxcal.data.make_source(config.data, split=split, size=config.source_hw)``; plain
     ``streets`` is cached in :func:`streets_cache_dir`, ``source_options`` go to the training
-    split's source. With ``handheld_scenes`` or ``indoor_scenes`` the training split is the
-    driving views (the first ``source_records`` of them) followed by that many hand-held views,
-    then that many indoor ones."""
+    split's source. With ``handheld_scenes``, ``indoor_scenes`` or ``overlook_scenes`` the
+    training split is the driving views (the first ``source_records`` of them) followed by that
+    many hand-held views, then that many indoor ones, then that many from above."""
     from jaxcal import data
 
     spec = f"streets:{streets_cache_dir()}" if config.data == "streets" else config.data
@@ -1014,6 +1014,13 @@ def parse_args(argv=None) -> argparse.Namespace:
         metavar="N",
         help="add one indoor view (inside a furnished room) of the room of each of the first N "
         "training seeds after the driving and hand-held views (streets data)",
+    )
+    parser.add_argument(
+        "--overlook-scenes",
+        type=int,
+        metavar="N",
+        help="add one view from above (4-60 m over a street, looking down) of each of the "
+        "first N training scenes after the driving, hand-held and indoor views (streets data)",
     )
     parser.add_argument("--seed", type=int)
     parser.add_argument("--source-records", type=int, help="train on the first N sources")

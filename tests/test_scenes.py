@@ -180,6 +180,29 @@ def test_hand_held_views_turn_anywhere_and_tilt_from_the_travel_lanes():
     assert not inside.any()
 
 
+def test_overlook_views_look_down_from_above_the_street_clear_of_every_solid():
+    scene = sequences.scene_of(1000)
+    options = sequences.RenderOptions(viewpoint="overlook")
+    poses = sequences.random_view_poses(scene, 300, np.random.default_rng(0), options)
+    heights = -poses[:, 1, 3]
+    assert heights.min() >= 4.0 and heights.max() <= 60.0
+    # Log-uniform: as many views below the geometric middle (15.5 m) as above it.
+    assert 0.4 < np.mean(heights < math.sqrt(4.0 * 60.0)) < 0.6
+    pitch = _view_angles(poses)[1]
+    assert pitch.max() <= -math.radians(3.0) + 1e-9 and pitch.min() >= -math.radians(45.0) - 1e-9
+    # At least 1 m from every box and from the bounding box of every tree crown.
+    crowns = scene.ellipsoids[: scene.n_ellipsoids]
+    solids = np.concatenate([
+        scene.boxes[: scene.n_boxes],
+        np.concatenate([crowns[:, :3] - crowns[:, 3:], crowns[:, :3] + crowns[:, 3:]], 1),
+    ])  # fmt: skip
+    centres = poses[:, None, :3, 3]
+    gap = np.maximum(np.maximum(solids[None, :, :3] - centres, centres - solids[None, :, 3:]), 0)
+    assert np.sqrt((gap**2).sum(-1)).min() >= 1.0
+    again = sequences.random_view_poses(scene, 300, np.random.default_rng(0), options)
+    np.testing.assert_array_equal(poses, again)
+
+
 def test_the_contact_sheet_renders_the_viewpoint_asked_for(tmp_path, monkeypatch):
     from jaxcal.scenes import __main__ as cli
 

@@ -457,6 +457,13 @@ def test_indoor_scenes_follow_the_hand_held_views(tmp_path, monkeypatch):
     assert len(train.make_data_source(alone, "train")) == 1500 + 200
     with pytest.raises(ValueError, match="indoor_scenes must be >= 0"):
         dataclasses.replace(config, indoor_scenes=-1).validate()
+    above = train.parse_args([*argv, "--indoor-scenes", "200", "--overlook-scenes", "100"])
+    parts = train.make_data_source(train.resolve_config(above, tmp_path), "train")._sources
+    assert [part.render_options for part in parts[1:]] == [
+        {"viewpoint": "indoor"},
+        {"viewpoint": "overlook"},
+    ]
+    assert len(parts[2]) == 100 and parts[2].K == parts[0].K
 
 
 def test_sources_kept_in_memory_train_the_same_network(tmp_path):

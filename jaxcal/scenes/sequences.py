@@ -24,8 +24,10 @@ MOTIONS = ("drive", "forward", "lateral", "rotate")
 # Where render_views puts its cameras: "drive" looks along the street from the travel lanes, as a
 # dash camera does; "handheld" stands in the same lanes but turns anywhere and tilts, as a
 # person taking a photograph does (facades seen at a slant or square on, looking up); "indoor"
-# stands inside a furnished room of the seed (jaxcal.scenes.rooms) instead of on its streets.
-VIEWPOINTS = ("drive", "handheld", "indoor")
+# stands inside a furnished room of the seed (jaxcal.scenes.rooms) instead of on its streets;
+# "overlook" looks down on the city from above a street, as from a window, a roof or a drone:
+# whole buildings, blocks away, fill a narrow view there, as in a photograph of a landmark.
+VIEWPOINTS = ("drive", "handheld", "indoor", "overlook")
 FPS = 10.0
 
 
@@ -434,6 +436,34 @@ def _handheld_angles(rng: np.random.Generator, along_x: bool, fixed_height: floa
     return heading, pitch, roll, height
 
 
+OVERLOOK_HEIGHT_M = (4.0, 60.0)
+OVERLOOK_CLEARANCE_M = 1.0
+
+
+def _overlook_angles(rng: np.random.Generator, along_x: bool, fixed_height: float | None):
+    """Any heading; 4 to 60 m up (log-uniform: a window or a roof more often than a drone);
+    pitch 3 to 45 degrees down; roll of a degree or two."""
+    heading = rng.uniform(-math.pi, math.pi)
+    height = fixed_height or math.exp(rng.uniform(*np.log(OVERLOOK_HEIGHT_M)))
+    pitch = -rng.uniform(math.radians(3.0), math.radians(45.0))
+    roll = np.clip(rng.normal(0.0, math.radians(1.5)), -0.07, 0.07)
+    return heading, pitch, roll, height
+
+
+def _clearance(centre: np.ndarray, boxes: np.ndarray) -> float:
+    """Distance from ``centre`` to the nearest of ``boxes`` ``(N, 6)`` (0 inside one)."""
+    boxes = boxes.astype(np.float64)
+    gap = np.maximum(np.maximum(boxes[:, :3] - centre, centre - boxes[:, 3:]), 0.0)
+    return float(np.sqrt((gap * gap).sum(-1)).min())
+
+
+def _solid_bounds(scene: layout.Scene) -> np.ndarray:
+    """The boxes of ``scene`` and the bounding boxes of its tree crowns, ``(N, 6)``."""
+    crowns = scene.ellipsoids[: scene.n_ellipsoids]
+    crown_boxes = np.concatenate([crowns[:, :3] - crowns[:, 3:], crowns[:, :3] + crowns[:, 3:]], 1)
+    return np.concatenate([scene.boxes[: scene.n_boxes], crown_boxes])
+
+
 ROOM_WALL_CLEARANCE_M = 0.45
 ROOM_FURNITURE_CLEARANCE_M = 0.3
 ROOM_VIEW_DEPTH_M = 1.8
@@ -455,15 +485,14 @@ def _room_pose(scene: layout.Scene, rng: np.random.Generator, fixed_height: floa
     wall in front of it), pitch mostly a little down (a table, a shelf; -20 to +15 degrees),
     roll of a few degrees."""
     x0, z0, x1, z1, height = (float(v) for v in scene.room)
-    boxes = scene.boxes[: scene.n_boxes].astype(np.float64)
+    boxes = scene.boxes[: scene.n_boxes]
     best, best_clearance = None, -1.0
     for _ in range(200):  # the most open of the tries, if none is clear (a crowded room)
         x = rng.uniform(x0 + ROOM_WALL_CLEARANCE_M, x1 - ROOM_WALL_CLEARANCE_M)
         z = rng.uniform(z0 + ROOM_WALL_CLEARANCE_M, z1 - ROOM_WALL_CLEARANCE_M)
         h = fixed_height or rng.uniform(0.9, min(1.8, height - 0.3))
         centre = np.array([x, -h, z])
-        gap = np.maximum(np.maximum(boxes[:, :3] - centre, centre - boxes[:, 3:]), 0.0)
-        clearance = float(np.sqrt((gap * gap).sum(-1)).min())
+        clearance = _clearance(centre, boxes)
         if clearance > best_clearance:
             best, best_clearance = centre, clearance
         if clearance >= ROOM_FURNITURE_CLEARANCE_M:
@@ -489,12 +518,17 @@ def random_view_poses(
     looking along the street (either way) with a heading spread of a few degrees (now and then
     up to 40), pitch and roll of a degree or two, camera height 1.25 to 1.9 m. "handheld": any
     heading, pitch -12 to +25 degrees (3 up on average), roll of a few degrees, height 1.4 to
-    1.9 m. "indoor" (a room scene): see ``_room_pose``.
+    1.9 m. "overlook": above the travel lanes, any heading, 4 to 60 m up, pitch 3 to 45
+    degrees down (``_overlook_angles``). "indoor" (a room scene): see ``_room_pose``.
     """
     if options.viewpoint == "indoor":
         if scene.room is None:
             raise ValueError("the indoor viewpoint needs a room scene (jaxcal.scenes.rooms)")
         return np.stack([_room_pose(scene, rng, options.camera_height_m) for _ in range(n_views)])
+    if options.viewpoint == "overlook":
+        return np.stack(
+            [_overlook_pose(scene, rng, options.camera_height_m) for _ in range(n_views)]
+        )
     angles = _handheld_angles if options.viewpoint == "handheld" else _drive_angles
     poses = np.zeros((n_views, 4, 4))
     for v in range(n_views):
@@ -502,6 +536,24 @@ def random_view_poses(
         heading, pitch, roll, height = angles(rng, along_x, options.camera_height_m)
         poses[v] = rigs.make_poses([[x, -height, z]], heading, pitch, roll)[0]
     return poses
+
+
+def _overlook_pose(scene: layout.Scene, rng: np.random.Generator, fixed_height: float | None):
+    """A camera above the travel lanes (``_overlook_angles``), at least 1 m from any box or
+    tree crown: a traffic light or a tree over the lane moves it to another spot (the most open
+    of 50)."""
+    solids = _solid_bounds(scene)
+    best, best_clearance = None, -1.0
+    for _ in range(50):
+        (x, z), along_x = _lane_position(scene, rng)
+        heading, pitch, roll, height = _overlook_angles(rng, along_x, fixed_height)
+        clearance = _clearance(np.array([x, -height, z]), solids)
+        if clearance > best_clearance:
+            best, best_clearance = (x, z, heading, pitch, roll, height), clearance
+        if clearance >= OVERLOOK_CLEARANCE_M:
+            break
+    x, z, heading, pitch, roll, height = best
+    return rigs.make_poses([[x, -height, z]], heading, pitch, roll)[0]
 
 
 # ---- public entry points -----------------------------------------------------------------------
