@@ -440,7 +440,7 @@ OVERLOOK_HEIGHT_M = (4.0, 60.0)
 OVERLOOK_CLEARANCE_M = 1.0
 
 
-def _overlook_angles(rng: np.random.Generator, along_x: bool, fixed_height: float | None):
+def _overlook_angles(rng: np.random.Generator, fixed_height: float | None):
     """Any heading; 4 to 60 m up (log-uniform: a window or a roof more often than a drone);
     pitch 3 to 45 degrees down; roll of a degree or two."""
     heading = rng.uniform(-math.pi, math.pi)
@@ -545,8 +545,8 @@ def _overlook_pose(scene: layout.Scene, rng: np.random.Generator, fixed_height: 
     solids = _solid_bounds(scene)
     best, best_clearance = None, -1.0
     for _ in range(50):
-        (x, z), along_x = _lane_position(scene, rng)
-        heading, pitch, roll, height = _overlook_angles(rng, along_x, fixed_height)
+        (x, z), _ = _lane_position(scene, rng)
+        heading, pitch, roll, height = _overlook_angles(rng, fixed_height)
         clearance = _clearance(np.array([x, -height, z]), solids)
         if clearance > best_clearance:
             best, best_clearance = (x, z, heading, pitch, roll, height), clearance
