@@ -457,6 +457,21 @@ def _clearance(centre: np.ndarray, boxes: np.ndarray) -> float:
     return float(np.sqrt((gap * gap).sum(-1)).min())
 
 
+def _most_open(draw, solids: np.ndarray, needed_m: float, tries: int):
+    """The first of up to ``tries`` draws whose camera centre is ``needed_m`` clear of
+    ``solids`` (:func:`_clearance`), or the most open of them if none is. ``draw()`` returns
+    ``(centre, pose)``; the pose is what is kept."""
+    best, best_clearance = None, -1.0
+    for _ in range(tries):
+        centre, pose = draw()
+        clearance = _clearance(centre, solids)
+        if clearance > best_clearance:
+            best, best_clearance = pose, clearance
+        if clearance >= needed_m:
+            break
+    return best
+
+
 def _solid_bounds(scene: layout.Scene) -> np.ndarray:
     """The boxes of ``scene`` and the bounding boxes of its tree crowns, ``(N, 6)``."""
     crowns = scene.ellipsoids[: scene.n_ellipsoids]
@@ -485,19 +500,17 @@ def _room_pose(scene: layout.Scene, rng: np.random.Generator, fixed_height: floa
     wall in front of it), pitch mostly a little down (a table, a shelf; -20 to +15 degrees),
     roll of a few degrees."""
     x0, z0, x1, z1, height = (float(v) for v in scene.room)
-    boxes = scene.boxes[: scene.n_boxes]
-    best, best_clearance = None, -1.0
-    for _ in range(200):  # the most open of the tries, if none is clear (a crowded room)
+
+    def draw():
         x = rng.uniform(x0 + ROOM_WALL_CLEARANCE_M, x1 - ROOM_WALL_CLEARANCE_M)
         z = rng.uniform(z0 + ROOM_WALL_CLEARANCE_M, z1 - ROOM_WALL_CLEARANCE_M)
         h = fixed_height or rng.uniform(0.9, min(1.8, height - 0.3))
         centre = np.array([x, -h, z])
-        clearance = _clearance(centre, boxes)
-        if clearance > best_clearance:
-            best, best_clearance = centre, clearance
-        if clearance >= ROOM_FURNITURE_CLEARANCE_M:
-            break
-    centre = best
+        return centre, centre
+
+    # The most open of the tries, if none is clear (a crowded room).
+    boxes = scene.boxes[: scene.n_boxes]
+    centre = _most_open(draw, boxes, ROOM_FURNITURE_CLEARANCE_M, tries=200)
     x, z = centre[0], centre[2]
     headings = rng.uniform(-math.pi, math.pi, 32)
     depths = [_distance_to_wall(x, z, a, scene.room) for a in headings]
@@ -526,8 +539,9 @@ def random_view_poses(
             raise ValueError("the indoor viewpoint needs a room scene (jaxcal.scenes.rooms)")
         return np.stack([_room_pose(scene, rng, options.camera_height_m) for _ in range(n_views)])
     if options.viewpoint == "overlook":
+        solids = _solid_bounds(scene)
         return np.stack(
-            [_overlook_pose(scene, rng, options.camera_height_m) for _ in range(n_views)]
+            [_overlook_pose(scene, solids, rng, options.camera_height_m) for _ in range(n_views)]
         )
     angles = _handheld_angles if options.viewpoint == "handheld" else _drive_angles
     poses = np.zeros((n_views, 4, 4))
@@ -538,22 +552,21 @@ def random_view_poses(
     return poses
 
 
-def _overlook_pose(scene: layout.Scene, rng: np.random.Generator, fixed_height: float | None):
-    """A camera above the travel lanes (``_overlook_angles``), at least 1 m from any box or
-    tree crown: a traffic light or a tree over the lane moves it to another spot (the most open
-    of 50)."""
-    solids = _solid_bounds(scene)
-    best, best_clearance = None, -1.0
-    for _ in range(50):
+def _overlook_pose(
+    scene: layout.Scene, solids: np.ndarray, rng: np.random.Generator, fixed_height: float | None
+):
+    """A camera above the travel lanes (``_overlook_angles``), at least 1 m from any of
+    ``solids`` (:func:`_solid_bounds`: boxes and tree crowns): a traffic light or a tree over
+    the lane moves it to another spot (the most open of 50)."""
+
+    def draw():
         (x, z), _ = _lane_position(scene, rng)
         heading, pitch, roll, height = _overlook_angles(rng, fixed_height)
-        clearance = _clearance(np.array([x, -height, z]), solids)
-        if clearance > best_clearance:
-            best, best_clearance = (x, z, heading, pitch, roll, height), clearance
-        if clearance >= OVERLOOK_CLEARANCE_M:
-            break
-    x, z, heading, pitch, roll, height = best
-    return rigs.make_poses([[x, -height, z]], heading, pitch, roll)[0]
+        centre = np.array([x, -height, z])
+        return centre, (centre, heading, pitch, roll)
+
+    centre, heading, pitch, roll = _most_open(draw, solids, OVERLOOK_CLEARANCE_M, tries=50)
+    return rigs.make_poses([centre], heading, pitch, roll)[0]
 
 
 # ---- public entry points -----------------------------------------------------------------------
