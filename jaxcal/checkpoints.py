@@ -159,6 +159,7 @@ def create_model_from_config(config: dict, *, rngs: nnx.Rngs | None = None):
             head_features=config.get("head_features"),
             ranges=ranges,
             distortion_target=config.get("distortion_target", "lam"),
+            spread=bool(config.get("spread", False)),
             compute_dtype=config.get("compute_dtype", "float32"),
             rngs=nnx.Rngs(0) if rngs is None else rngs,
         )

@@ -20,6 +20,7 @@ from jaxcal.synth import CAMERA_DRAWS
 # hashable (name, (low, high)) pairs for the frozen config.
 PAPER_RANGES = tuple(models.PAPER_RANGES.items())
 KITTI_HW = (375, 1242)
+REAL_SOURCE_KINDS = ("panoramas", "photos")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -84,6 +85,16 @@ class TrainConfig:
     # buildings fill only a wide view; from above or afar, as in a landmark's photograph, a
     # narrow one.
     overlook_scenes: int = 0
+    # Real imagery after all rendered views (training split only): data source specs,
+    # "panoramas:DIR" (jaxcal.data.panoramas: views of DIR/train/*) or "photos:DIR" (every scene
+    # folder of DIR/train/ with its calibration file, jaxcal.data.folder), each view then
+    # distorted on device as the rendered ones are.
+    real_sources: tuple = ()
+    panorama_views: int = 32  # views cut from each training panorama
+    # The network also predicts a Laplace scale per parameter (jaxcal.models, "Spreads"), fitted
+    # by its negative log-likelihood at this weight beside the values' L1 (jaxcal.train).
+    spread: bool = False
+    spread_weight: float = 0.25
     batch_size: int = 40  # synthetic images per step, over all devices and hosts
     variants: int = 1
     synthetic_per_source: int = 10
@@ -195,6 +206,15 @@ class TrainConfig:
             _check_ranges(label, ranges)
         if self.width < 1 or self.val_images < 1:
             raise ValueError("width and val_images must be positive")
+        for spec in self.real_sources:
+            if str(spec).partition(":")[0] not in REAL_SOURCE_KINDS or ":" not in str(spec):
+                raise ValueError(
+                    f"real_sources entries must be 'panoramas:DIR' or 'photos:DIR', got {spec!r}"
+                )
+        if self.panorama_views < 1:
+            raise ValueError(f"panorama_views must be >= 1, got {self.panorama_views}")
+        if not self.spread_weight >= 0:
+            raise ValueError(f"spread_weight must be >= 0, got {self.spread_weight}")
         return self
 
     def to_json_dict(self) -> dict:
@@ -246,6 +266,8 @@ def config_from_dict(values: dict) -> TrainConfig:
     for name in ("image_hw", "source_hw", "stage_sizes"):
         if name in values:
             values[name] = tuple(int(v) for v in values[name])
+    if "real_sources" in values:
+        values["real_sources"] = tuple(str(v) for v in values["real_sources"])
     if "source_options" in values:
         values["source_options"] = tuple((str(k), v) for k, v in values["source_options"])
     if isinstance(values.get("augment"), dict):

@@ -52,6 +52,13 @@ by ``f**2`` — a product it must learn from L1 alone. ``"lam_image"`` regresses
 ``lam = lam_image * f**2`` from the network's own ``f``; the training loss then supervises both
 ``lam_image`` and ``lam``. Either way the output dict has ``cx, cy, f, lam`` (plus
 ``lam_image`` for the second).
+
+**Spreads** (``spread=True``): each head also emits, per parameter it serves (``lam`` for
+``lam_image``), a log-scale map and its own attention, pooled the same way, and returns
+``spread_NAME = width * SPREAD_AT_ZERO * exp(v)``: the scale ``b`` of a Laplace distribution of
+the error, in the parameter's units (its median absolute error is ``b ln 2``). The training
+(:func:`jaxcal.train.spread_losses`) fits it by the Laplace negative log-likelihood of the
+value's error, the value itself keeping the paper's L1.
 """
 
 from __future__ import annotations
@@ -75,6 +82,9 @@ IMAGENET_MEAN = (0.485, 0.456, 0.406)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 RESNET34_STAGES = (3, 4, 6, 3)
 DISTORTION_TARGETS = ("lam", "lam_image")
+# A spread head's output at a zero log-offset, in units of its parameter's range width: about a
+# trained network's typical error, so that a fresh head starts near the scale it must learn.
+SPREAD_AT_ZERO = 0.05
 # Normalization range of lam / f**2 (the model docstring): the paper's box spans [-2.8, 0], but
 # feasibility keeps 95 % of the synthetic cameras above -0.72 (KITTI-like sources) or -1.17 (the
 # cpu preset's 110-degree sources).
@@ -342,11 +352,14 @@ class RegressionHead(nnx.Module):
         hidden: int = 128,
         num_convs: int = 2,
         ranges: dict | None = None,
+        spread_names: Sequence[str] = (),
         dtype=None,
         rngs: nnx.Rngs,
     ):
         ranges = PAPER_RANGES if ranges is None else ranges
         self.names = tuple(names)
+        self.spread_names = tuple(spread_names)
+        self.spread_widths = tuple(float(ranges[n][1] - ranges[n][0]) for n in self.spread_names)
         self.centres = tuple(0.5 * (ranges[n][0] + ranges[n][1]) for n in self.names)
         self.widths = tuple(float(ranges[n][1] - ranges[n][0]) for n in self.names)
         convs, norms = [], []
@@ -365,23 +378,40 @@ class RegressionHead(nnx.Module):
         self.convs, self.norms = nnx.List(convs), nnx.List(norms)
         self.hidden = _conv(features + 2, hidden, 1, init=_glorot, dtype=dtype, rngs=rngs)
         self.out = _conv(hidden + 2, 2 * len(self.names), 1, init=_glorot, dtype=dtype, rngs=rngs)
+        if self.spread_names:
+            self.spread = _conv(
+                hidden + 2, 2 * len(self.spread_names), 1, init=_glorot, dtype=dtype, rngs=rngs
+            )
 
     def __call__(self, x, use_running_average=None) -> dict[str, jax.Array]:
         """``x (B, h, w, C)`` -> ``{name: (B,) float32}`` in the normalized convention."""
         for conv, norm in zip(self.convs, self.norms, strict=True):
             x = nnx.relu(norm(conv(_with_coordinates(x)), use_running_average))
-        x = nnx.relu(self.hidden(_with_coordinates(x)))
-        x = self.out(_with_coordinates(x)).astype(jnp.float32)
-        n = len(self.names)
-        values = x[..., :n].reshape(x.shape[0], -1, n)
-        attention = jax.nn.softmax(x[..., n:].reshape(x.shape[0], -1, n), axis=1)
-        offsets = jnp.sum(attention * values, axis=1)
-        return {
+        hidden = _with_coordinates(nnx.relu(self.hidden(_with_coordinates(x))))
+        offsets = _attention_pool(self.out(hidden))
+        outputs = {
             name: centre + width * offsets[:, i]
             for i, (name, centre, width) in enumerate(
                 zip(self.names, self.centres, self.widths, strict=True)
             )
         }
+        if self.spread_names:
+            log_spreads = _attention_pool(self.spread(hidden))
+            for i, (name, width) in enumerate(
+                zip(self.spread_names, self.spread_widths, strict=True)
+            ):
+                outputs[f"spread_{name}"] = width * SPREAD_AT_ZERO * jnp.exp(log_spreads[:, i])
+        return outputs
+
+
+def _attention_pool(x: jax.Array) -> jax.Array:
+    """``(B, h, w, 2 n)`` value and attention-logit maps -> ``(B, n)`` attention-weighted means
+    of the values over the grid."""
+    x = x.astype(jnp.float32)
+    n = x.shape[-1] // 2
+    values = x[..., :n].reshape(x.shape[0], -1, n)
+    attention = jax.nn.softmax(x[..., n:].reshape(x.shape[0], -1, n), axis=1)
+    return jnp.sum(attention * values, axis=1)
 
 
 def _eval_flag(train: bool | None):
@@ -401,6 +431,7 @@ class _CalibrationNetwork(nnx.Module):
         head_features: int | None = None,
         ranges: dict | None = None,
         distortion_target: str = "lam",
+        spread: bool = False,
         dtype=None,
         rngs: nnx.Rngs,
     ):
@@ -409,6 +440,7 @@ class _CalibrationNetwork(nnx.Module):
                 f"distortion_target must be one of {DISTORTION_TARGETS}, got {distortion_target!r}"
             )
         self.distortion_name = distortion_target
+        self.predicts_spread = bool(spread)
         ranges = {**PAPER_RANGES, **(ranges or {}), "lam_image": LAM_IMAGE_RANGE}
         self.backbone = ResNet(stage_sizes=stage_sizes, width=width, dtype=dtype, rngs=rngs)
         features = self.backbone.stage_features[2] if head_features is None else head_features
@@ -425,6 +457,12 @@ class _CalibrationNetwork(nnx.Module):
     def _build_heads(self, make_head, layer3_features: int, layer4_features: int):
         raise NotImplementedError
 
+    def _spread_names(self, names: Sequence[str]) -> tuple[str, ...]:
+        """The parameters a head gives spreads for: its own, ``lam`` for ``lam_image``."""
+        if not self.predicts_spread:
+            return ()
+        return tuple("lam" if n == "lam_image" else n for n in names)
+
     def _with_lam(self, outputs: dict) -> dict:
         """``lam`` from ``lam_image`` and ``f`` when the network regresses ``lam_image``."""
         if self.distortion_name == "lam_image":
@@ -436,8 +474,13 @@ class DeepSup(_CalibrationNetwork):
     """The paper's network: ``(cx, cy)`` supervised at ``layer3``, ``(f, lam)`` at ``layer4``."""
 
     def _build_heads(self, make_head, layer3_features, layer4_features):
-        self.principal_point_head = make_head(layer3_features, ("cx", "cy"))
-        self.focal_distortion_head = make_head(layer4_features, ("f", self.distortion_name))
+        focal_names = ("f", self.distortion_name)
+        self.principal_point_head = make_head(
+            layer3_features, ("cx", "cy"), spread_names=self._spread_names(("cx", "cy"))
+        )
+        self.focal_distortion_head = make_head(
+            layer4_features, focal_names, spread_names=self._spread_names(focal_names)
+        )
 
     def __call__(self, images, train: bool | None = None) -> dict[str, jax.Array]:
         flag = _eval_flag(train)
@@ -454,7 +497,10 @@ class MultiTask(_CalibrationNetwork):
     """The paper's baseline: all four parameters from ``layer4``."""
 
     def _build_heads(self, make_head, layer3_features, layer4_features):
-        self.calibration_head = make_head(layer4_features, ("cx", "cy", "f", self.distortion_name))
+        names = ("cx", "cy", "f", self.distortion_name)
+        self.calibration_head = make_head(
+            layer4_features, names, spread_names=self._spread_names(names)
+        )
 
     def __call__(self, images, train: bool | None = None) -> dict[str, jax.Array]:
         flag = _eval_flag(train)
@@ -472,6 +518,7 @@ def create_model(
     head_features: int | None = None,
     ranges: dict | None = None,
     distortion_target: str = "lam",
+    spread: bool = False,
     compute_dtype: str = "float32",
     rngs: nnx.Rngs,
 ):
@@ -487,6 +534,7 @@ def create_model(
         head_features=head_features,
         ranges=ranges,
         distortion_target=distortion_target,
+        spread=spread,
         dtype=dtype,
         rngs=rngs,
     )

@@ -151,12 +151,20 @@ def _load_init_weights(config: TrainConfig, graphdef, model_state: dict) -> dict
 
     kind, _, path = config.init.partition(":")
     if kind == "jaxcal" and path:
-        return _jaxcal_init_weights(config, path)
+        return _overlay(model_state, _jaxcal_init_weights(config, path))
     if kind != "torchvision" or not path:
         raise ValueError(f"--init must be torchvision:PATH or jaxcal:PATH, got {config.init!r}")
     model = checkpoints.merge_model(graphdef, model_state, train=True)
     torch_convert.load_torchvision_backbone(model.backbone, path)
     return checkpoints.split_model(model)[1]
+
+
+def _overlay(fresh: dict, loaded: dict) -> dict:
+    """``fresh`` with every leaf that ``loaded`` also has replaced by ``loaded``'s: a network
+    gaining spread heads keeps the rest of its weights and starts the new layers fresh."""
+    if not isinstance(fresh, dict):
+        return loaded
+    return {k: _overlay(v, loaded[k]) if k in loaded else v for k, v in fresh.items()}
 
 
 def _jaxcal_init_weights(config: TrainConfig, path: str) -> dict:
@@ -253,6 +261,21 @@ def l1_losses(predictions: dict, labels: dict, config: TrainConfig) -> dict:
     return losses
 
 
+def spread_losses(predictions: dict, labels: dict, config: TrainConfig) -> dict:
+    """Per-parameter mean Laplace negative log-likelihood ``|e| / b + log b`` of each value's
+    error ``e`` under its predicted scale ``b`` (``spread_NAME``), both in units of the range
+    width as the L1 is, the error held fixed: the spreads learn how far to trust a value, and the
+    values are trained by the L1 alone."""
+    ranges = config.ranges_dict()
+    losses = {}
+    for name in PARAMETER_NAMES:
+        width = ranges[name][1] - ranges[name][0] if config.loss_scale == "range" else 1.0
+        error = jax.lax.stop_gradient(jnp.abs(predictions[name] - labels[name])) / width
+        scale = predictions[f"spread_{name}"] / width
+        losses[f"nll_{name}"] = jnp.mean(error / scale + jnp.log(scale))
+    return losses
+
+
 def training_images(step_key, batch: dict, config: TrainConfig):
     """A step's training images and labels: the synthesis, the random mirror, the photometric
     augmentation (validation images get the synthesis only)."""
@@ -289,8 +312,13 @@ def train_step(state: TrainState, batch: dict, *, graphdef, tx, config: TrainCon
         model = nnx.merge(graphdef, params, state.model["batch_stats"])
         predictions = model(images, train=True)
         losses = l1_losses(predictions, labels, config)
+        total = sum(losses.values())
+        if config.spread:
+            nll = spread_losses(predictions, labels, config)
+            total = total + config.spread_weight * sum(nll.values())
+            losses = {**losses, **nll}
         batch_stats = nnx.to_pure_dict(nnx.state(model, nnx.BatchStat))
-        return sum(losses.values()), (losses, batch_stats)
+        return total, (losses, batch_stats)
 
     grads, (losses, batch_stats) = jax.grad(loss_fn, has_aux=True)(state.model["params"])
     updates, opt_state = tx.update(grads, state.opt_state, state.model["params"])
@@ -301,7 +329,12 @@ def train_step(state: TrainState, batch: dict, *, graphdef, tx, config: TrainCon
         step=state.step + 1,
         key=state.key,
     )
-    metrics = {"loss": sum(losses.values()), **{f"l1_{n}": v for n, v in losses.items()}}
+    l1 = {n: v for n, v in losses.items() if not n.startswith("nll_")}
+    metrics = {
+        "loss": sum(l1.values()),
+        **{f"l1_{n}": v for n, v in l1.items()},
+        **{n: v for n, v in losses.items() if n.startswith("nll_")},
+    }
     return new_state, metrics
 
 
@@ -410,7 +443,7 @@ def make_data_source(config: TrainConfig, split: str):
         options["render_scale"] = config.source_render_scale
     source = data.make_source(spec, split=split, size=config.source_hw, **options)
     extras = config.extra_viewpoint_scenes()
-    if split != "train" or not extras:
+    if split != "train" or not (extras or config.real_sources):
         return source
     parts = [source]
     for viewpoint, n_scenes in extras:
@@ -421,8 +454,43 @@ def make_data_source(config: TrainConfig, split: str):
             "render_options": {**options.get("render_options", {}), "viewpoint": viewpoint},
         }
         parts.append(data.make_source(spec, split=split, size=config.source_hw, **extra_options))
-    lengths = [config.source_records] + [None] * len(extras)
-    return loader.ConcatDataSource(parts, lengths=lengths)
+    real = make_real_sources(config)
+    lengths = [config.source_records] + [None] * (len(extras) + len(real))
+    return loader.ConcatDataSource(parts + real, lengths=lengths)
+
+
+def make_real_sources(config: TrainConfig) -> list:
+    """The training split of ``config.real_sources``: a :class:`~jaxcal.data.panoramas.
+    PanoramaSource` per ``panoramas:DIR`` (views at ``source_hw`` and the streets' source focal
+    length, shared out per scene where ``DIR/../pool.json`` names them), a
+    :class:`~jaxcal.data.folder.FolderSource` per scene folder of ``photos:DIR``."""
+    from jaxcal.data.folder import FolderSource
+    from jaxcal.data.panoramas import PanoramaSource, scenes_of_pool
+
+    focal = 0.35 if config.source_focal is None else config.source_focal
+    parts = []
+    for spec in config.real_sources:
+        kind, _, where = spec.partition(":")
+        root = pathlib.Path(where).expanduser()
+        if kind == "panoramas":
+            parts.append(
+                PanoramaSource(
+                    root,
+                    "train",
+                    size=config.source_hw,
+                    focal=focal,
+                    views_per_panorama=config.panorama_views,
+                    seed=config.seed,
+                    scene_of=scenes_of_pool(root.parent / "pool.json"),
+                )
+            )
+            continue
+        folder = root / "train"
+        scenes = sorted(d for d in folder.iterdir() if d.is_dir()) if folder.is_dir() else []
+        if not scenes:
+            raise ValueError(f"real source {spec!r}: no scene folders in {folder}")
+        parts += [FolderSource(scene, split="all", size=config.source_hw) for scene in scenes]
+    return parts
 
 
 class SelectSourceFields(loader.MapTransform):
@@ -436,7 +504,7 @@ def num_train_sources(config: TrainConfig, source) -> int:
     """The records the sampler draws from: the first ``source_records`` (all by default), or
     with added viewpoints all of them (the limit is on the driving part, already applied)."""
     n = len(source)
-    if config.source_records is None or config.extra_viewpoint_scenes():
+    if config.source_records is None or config.extra_viewpoint_scenes() or config.real_sources:
         return n
     return min(n, config.source_records)
 
@@ -929,6 +997,11 @@ def parse_args(argv=None) -> argparse.Namespace:
         description="Train the single-image calibration network (DeepSup or MultiTask).",
     )
     parser.add_argument("--preset", choices=sorted(PRESETS), default="cpu")
+    parser.add_argument(
+        "--recipe",
+        help="a JSON file of TrainConfig fields over its 'preset' (experiments/recipes): the "
+        "run's configuration as data; the flags below override it",
+    )
     parser.add_argument("--data", help="streets (default) | kitti:DIR | folder:DIR")
     parser.add_argument("--model", choices=("deepsup", "multitask"))
     parser.add_argument("--workdir", help="default: runs/PRESET-MODEL")
@@ -1022,6 +1095,22 @@ def parse_args(argv=None) -> argparse.Namespace:
         help="add one view from above (4-60 m over a street, looking down) of each of the "
         "first N training scenes after the driving, hand-held and indoor views (streets data)",
     )
+    parser.add_argument(
+        "--real-source",
+        action="append",
+        dest="real_sources",
+        metavar="KIND:DIR",
+        help="add real imagery to the training split: panoramas:DIR (equirectangular "
+        "panoramas in DIR/train) or photos:DIR (calibrated scene folders in DIR/train); "
+        "repeatable",
+    )
+    parser.add_argument("--panorama-views", type=int, help="views cut from each panorama")
+    parser.add_argument(
+        "--spread",
+        action="store_true",
+        default=None,
+        help="also predict a Laplace scale per parameter (its uncertainty)",
+    )
     parser.add_argument("--seed", type=int)
     parser.add_argument("--source-records", type=int, help="train on the first N sources")
     parser.add_argument("--val-images", type=int)
@@ -1063,7 +1152,7 @@ def resolve_config(args: argparse.Namespace, workdir: pathlib.Path) -> TrainConf
         for f in dataclasses.fields(TrainConfig)
         if f.name != "preset" and getattr(args, f.name, None) is not None
     }
-    for name in ("image_hw", "source_hw", "stage_sizes"):
+    for name in ("image_hw", "source_hw", "stage_sizes", "real_sources"):
         if name in overrides:
             overrides[name] = tuple(overrides[name])
     if args.augment_mode is not None:
@@ -1073,6 +1162,8 @@ def resolve_config(args: argparse.Namespace, workdir: pathlib.Path) -> TrainConf
     config_path = workdir / "config.json"
     if args.resume and config_path.exists():
         base = config_from_dict(json.loads(config_path.read_text())["config"])
+    elif args.recipe:
+        base = read_recipe(args.recipe)
     else:
         base = PRESETS[args.preset]
     config = dataclasses.replace(base, **overrides)
@@ -1086,6 +1177,26 @@ def resolve_config(args: argparse.Namespace, workdir: pathlib.Path) -> TrainConf
     return config.validate()
 
 
+def read_recipe(path) -> TrainConfig:
+    """A recipe file: JSON ``{"preset": NAME, FIELD: VALUE, ...}``, the preset's config with
+    those fields replaced (``augment`` a dict of :class:`AugmentConfig` fields over the
+    preset's)."""
+    path = pathlib.Path(path)
+    try:
+        values = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError) as error:
+        raise ValueError(f"{path}: not a readable JSON recipe ({error})") from None
+    if not isinstance(values, dict) or values.get("preset") not in PRESETS:
+        raise ValueError(f"{path}: a recipe needs \"preset\": one of {sorted(PRESETS)}")
+    base = PRESETS[values["preset"]].to_json_dict()
+    if isinstance(values.get("augment"), dict):
+        values["augment"] = {**base["augment"], **values["augment"]}
+    try:
+        return config_from_dict({**base, **values}).validate()
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"{path}: {error}") from None
+
+
 def main(argv=None) -> int:
     args = parse_args(argv)
     try:
@@ -1096,7 +1207,8 @@ def main(argv=None) -> int:
                 process_id=args.process_id,
             )
         model = args.model or PRESETS[args.preset].model
-        workdir = pathlib.Path(args.workdir or f"runs/{args.preset}-{model}")
+        name = pathlib.Path(args.recipe).stem if args.recipe else f"{args.preset}-{model}"
+        workdir = pathlib.Path(args.workdir or f"runs/{name}")
         config = resolve_config(args, workdir)
         command = shlex.join(
             ["python", "-m", "jaxcal.train", *(sys.argv[1:] if argv is None else argv)]

@@ -620,3 +620,95 @@ def test_scenes_flag_sets_the_training_split_and_its_records(tmp_path, monkeypat
     folder = train.parse_args(["--preset", "cpu", "--data", f"folder:{tmp_path}", "--scenes", "9"])
     with pytest.raises(ValueError, match="scenes apply to --data streets, not 'folder:"):
         train.resolve_config(folder, tmp_path)
+
+
+def test_spread_heads_fit_the_laplace_scale_of_the_error():
+    # The spread loss at the best constant scale b = mean |e| is below its value at 2b and b/2,
+    # and the values' gradient comes from the L1 alone.
+    config = dataclasses.replace(CONFIG, spread=True)
+    labels = {n: jnp.zeros(64) for n in ("cx", "cy", "f", "lam")}
+    errors = jnp.linspace(-0.2, 0.2, 64)
+    predictions = {n: labels[n] + errors for n in labels}
+
+    def nll(b):
+        scaled = {**predictions, **{f"spread_{n}": jnp.full(64, b) for n in labels}}
+        return float(train.spread_losses(scaled, labels, config)["nll_f"])
+
+    width = 1.2  # f's range width: the loss is in range units
+    best = float(jnp.mean(jnp.abs(errors)))
+    assert nll(best) < nll(2 * best) and nll(best) < nll(best / 2)
+    assert nll(best) == pytest.approx(1 + np.log(best / width), abs=1e-5)
+
+    def value_loss(shift):
+        moved = {**predictions, "f": predictions["f"] + shift}
+        moved.update({f"spread_{n}": jnp.full(64, best) for n in labels})
+        return train.spread_losses(moved, labels, config)["nll_f"]
+
+    assert float(jax.grad(value_loss)(0.0)) == 0.0
+
+
+def test_spread_network_trains_from_a_network_without_spreads(tmp_path):
+    _run(tmp_path / "first", until_step=2)
+    config = dataclasses.replace(CONFIG, init=f"jaxcal:{tmp_path / 'first'}", spread=True)
+    graphdef, _, state = train.create_train_state(config, key=jax.random.key(1), total_steps=4)
+    trained = _final_state(tmp_path / "first")["model"]["params"]
+    params = state.model["params"]
+    head = params["focal_distortion_head"]
+    assert "spread" in head and "spread" not in trained["focal_distortion_head"]
+    np.testing.assert_array_equal(head["out"]["kernel"], trained["focal_distortion_head"]["out"]["kernel"])
+    result = train.train_and_evaluate(
+        config, tmp_path / "second", train_source=TextureSource(12),
+        val_source=TextureSource(4, seed=1), progress=False,
+    )  # fmt: skip
+    assert result["step"] == 4
+    model, _ = checkpoints.load_model_for_inference(tmp_path / "second")
+    outputs = model(jnp.zeros((2, 32, 96, 3)), train=False)
+    for name in ("cx", "cy", "f", "lam"):
+        assert outputs[f"spread_{name}"].shape == (2,)
+        assert np.all(np.asarray(outputs[f"spread_{name}"]) > 0)
+    records = [json.loads(line) for line in (tmp_path / "second" / "metrics.jsonl").open()]
+    assert any("nll_f" in r for r in records)
+
+
+def test_recipe_is_its_preset_with_fields_replaced(tmp_path):
+    recipe = tmp_path / "real.json"
+    recipe.write_text(json.dumps({
+        "preset": "cpu", "spread": True, "real_sources": ["panoramas:~/pool"],
+        "augment": {"p_jpeg": 0.25},
+    }))  # fmt: skip
+    config = train.resolve_config(train.parse_args(["--recipe", str(recipe), "--lr", "3e-4"]),
+                                  tmp_path / "run")
+    assert config.spread and config.real_sources == ("panoramas:~/pool",)
+    assert config.learning_rate == 3e-4 and config.width == 16
+    assert config.augment.p_jpeg == 0.25 and config.augment.p_noise == 0.7
+    recipe.write_text(json.dumps({"preset": "nope"}))
+    with pytest.raises(ValueError, match="real.json: a recipe needs"):
+        train.read_recipe(recipe)
+    recipe.write_text(json.dumps({"preset": "cpu", "real_sources": ["kitti:/x"]}))
+    with pytest.raises(ValueError, match="real_sources entries"):
+        train.read_recipe(recipe)
+
+
+def test_real_sources_follow_the_rendered_views(tmp_path, monkeypatch):
+    monkeypatch.setenv("JAXCAL_CACHE", str(tmp_path))
+    panoramas = tmp_path / "real" / "panoramas" / "train"
+    panoramas.mkdir(parents=True)
+    for i in range(2):
+        cv2.imwrite(str(panoramas / f"p{i}.png"), np.full((64, 128, 3), 40 * i, np.uint8))
+    scene = tmp_path / "real" / "photos" / "train" / "place"
+    scene.mkdir(parents=True)
+    cv2.imwrite(str(scene / "a.jpg"), np.zeros((200, 300, 3), np.uint8))
+    (scene / "calibration.json").write_text(json.dumps(
+        {"version": 1, "images": [], "aggregate": {"f": 0.9, "cx": 0.5, "cy": 0.5, "lam": 0}}
+    ))  # fmt: skip
+    argv = ["--preset", "cpu", "--scenes", "1000", "--source-records", "10", "--panorama-views",
+            "3", "--real-source", f"panoramas:{tmp_path / 'real' / 'panoramas'}",
+            "--real-source", f"photos:{tmp_path / 'real' / 'photos'}"]
+    config = train.resolve_config(train.parse_args(argv), tmp_path / "run")
+    source = train.make_data_source(config, "train")
+    assert len(source) == 10 + 6 + 1 and train.num_train_sources(config, source) == 17
+    panorama_view, photo = source[10], source[16]
+    assert panorama_view["image"].shape == photo["image"].shape == (320, 830, 3)
+    # Both at the preset's source size, each with its own focal length (f_px / W kept).
+    np.testing.assert_allclose(panorama_view["K"][0, 0], 0.35 * 830, rtol=1e-6)
+    np.testing.assert_allclose(photo["K"][0, 0], 0.9 * 830, rtol=1e-6)

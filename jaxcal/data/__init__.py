@@ -12,6 +12,7 @@ unrectified image). Images of other sizes are centre-cropped to ``size``'s aspec
 - :mod:`jaxcal.data.kitti` — KITTI Raw (rectified and unrectified layouts, the paper's splits,
   OXTS poses);
 - :mod:`jaxcal.data.folder` — a folder of the user's own calibrated images;
+- :mod:`jaxcal.data.panoramas` — views of equirectangular panoramas at seeded orientations;
 - :mod:`jaxcal.data.loader` — sampler, operations and the multi-process ``DataLoader``.
 """
 
