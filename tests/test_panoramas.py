@@ -14,6 +14,7 @@ from jaxcal.data import panoramas
 def numpy_rotation(yaw, pitch, roll):
     """Camera-to-world rotation from first principles: the camera's axes in world coordinates
     after turning right by yaw, up by pitch and clockwise by roll."""
+
     def about(axis, angle):
         axis = np.asarray(axis, float)
         k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
@@ -31,6 +32,7 @@ def numpy_source_pixel(x, y, camera, hw, rotation, panorama_hw):
     f_px, cx_px, cy_px = camera.f * width, camera.cx * width, camera.cy * height
     s_d = np.array([(x - cx_px) / f_px, (y - cy_px) / f_px])
     r_d = np.hypot(*s_d)
+
     def distorted_radius(r_u):
         return 2 * r_u / (1 + math.sqrt(1 - 4 * camera.lam * r_u**2))
 
@@ -107,8 +109,9 @@ def test_centre_pixel_reads_the_heading():
     panorama[:, column] = 255
     yaw = (column + 0.5) / panorama_hw[1] * 2 * math.pi - math.pi
     camera = Camera(1.0, 0.5 - 0.5 / hw[1], 0.5 - 0.5 / hw[0], 0.0)
-    view = np.asarray(panoramas.panorama_view(panorama, panoramas.rotation_matrix(yaw, 0, 0),
-                                              camera, hw))
+    view = np.asarray(
+        panoramas.panorama_view(panorama, panoramas.rotation_matrix(yaw, 0, 0), camera, hw)
+    )
     assert view[hw[0] // 2, hw[1] // 2, 0] == pytest.approx(1.0, abs=1e-5)
     assert view[hw[0] // 2, 0, 0] == pytest.approx(0.0, abs=1e-5)
 
@@ -118,8 +121,9 @@ def test_view_wraps_across_the_meridian():
     hw, panorama_hw = (16, 48), (90, 180)
     panorama = smooth_panorama(panorama_hw)
     camera = Camera(0.8, 0.5, 0.5, -0.3)
-    view = np.asarray(panoramas.panorama_view(panorama, panoramas.rotation_matrix(math.pi, 0, 0),
-                                              camera, hw))
+    view = np.asarray(
+        panoramas.panorama_view(panorama, panoramas.rotation_matrix(math.pi, 0, 0), camera, hw)
+    )
     steps = np.abs(np.diff(view, axis=1)).max()
     assert steps < 0.05
 
@@ -127,20 +131,25 @@ def test_view_wraps_across_the_meridian():
 def test_jit_vmap_and_supersample():
     hw, panorama_hw = (8, 24), (64, 128)
     panorama = smooth_panorama(panorama_hw)
-    cameras = Camera(np.array([0.8, 1.2]), np.array([0.5, 0.48]), np.array([0.5, 0.52]),
-                     np.array([0.0, -0.5]))
-    rotations = panoramas.rotation_matrix(np.array([0.0, 1.0]), np.array([0.1, -0.2]),
-                                          np.array([0.0, 0.1]))
+    cameras = Camera(
+        np.array([0.8, 1.2]), np.array([0.5, 0.48]), np.array([0.5, 0.52]), np.array([0.0, -0.5])
+    )
+    rotations = panoramas.rotation_matrix(
+        np.array([0.0, 1.0]), np.array([0.1, -0.2]), np.array([0.0, 0.1])
+    )
     batched = jax.jit(jax.vmap(lambda r, c: panoramas.panorama_view(panorama, r, c, hw)))
     views = np.asarray(batched(rotations, cameras))
     for i in range(2):
-        one = panoramas.panorama_view(panorama, rotations[i], jax.tree.map(lambda v: v[i], cameras),
-                                      hw)
+        one = panoramas.panorama_view(
+            panorama, rotations[i], jax.tree.map(lambda v, i=i: v[i], cameras), hw
+        )
         np.testing.assert_allclose(views[i], np.asarray(one), atol=1e-6)
     # Supersampling averages a finer grid of the same view: close to the plain warp here.
-    fine = np.asarray(panoramas.panorama_view(panorama, rotations[0],
-                                              jax.tree.map(lambda v: v[0], cameras), hw,
-                                              supersample=3))
+    fine = np.asarray(
+        panoramas.panorama_view(
+            panorama, rotations[0], jax.tree.map(lambda v: v[0], cameras), hw, supersample=3
+        )
+    )
     np.testing.assert_allclose(fine, views[0], atol=0.02)
 
 
@@ -156,15 +165,19 @@ def test_source_records(tmp_path):
     first, again = source[1], source[1]
     assert first["image"].shape == (40, 104, 3) and first["image"].dtype == np.uint8
     np.testing.assert_array_equal(first["image"], again["image"])
-    np.testing.assert_allclose(first["K"], [[36.4, 0, 51.5], [0, 36.4, 19.5], [0, 0, 1]],
-                               rtol=1e-6)
+    np.testing.assert_allclose(first["K"], [[36.4, 0, 51.5], [0, 36.4, 19.5], [0, 0, 1]], rtol=1e-6)
     assert source.orientation(0) != source.orientation(1)
     with pytest.raises(IndexError):
         source[3]
     # Two panoramas of one scene share its views.
     cv2.imwrite(str(folder / "c.png"), panorama[..., ::-1])
-    shared = panoramas.PanoramaSource(tmp_path, "train", size=(40, 104), views_per_panorama=4,
-                                      scene_of={"a.png": "home", "c.png": "home"})
+    shared = panoramas.PanoramaSource(
+        tmp_path,
+        "train",
+        size=(40, 104),
+        views_per_panorama=4,
+        scene_of={"a.png": "home", "c.png": "home"},
+    )
     assert len(shared) == 4 and shared.scenes == 1
     assert [shared.starts[i] for i in range(3)] == [0, 2, 4]
     (folder / "c.png").unlink()

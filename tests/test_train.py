@@ -655,7 +655,8 @@ def test_spread_network_trains_from_a_network_without_spreads(tmp_path):
     params = state.model["params"]
     head = params["focal_distortion_head"]
     assert "spread" in head and "spread" not in trained["focal_distortion_head"]
-    np.testing.assert_array_equal(head["out"]["kernel"], trained["focal_distortion_head"]["out"]["kernel"])
+    kernel = trained["focal_distortion_head"]["out"]["kernel"]
+    np.testing.assert_array_equal(head["out"]["kernel"], kernel)
     result = train.train_and_evaluate(
         config, tmp_path / "second", train_source=TextureSource(12),
         val_source=TextureSource(4, seed=1), progress=False,

@@ -160,9 +160,7 @@ def scenes_of_pool(pool_json: Path) -> dict[str, str] | None:
     if not pool_json.is_file():
         return None
     entries = json.loads(pool_json.read_text()).get("entries", [])
-    return {
-        Path(e["output"]).name: e["scene"] for e in entries if e.get("kind") == "panorama"
-    }
+    return {Path(e["output"]).name: e["scene"] for e in entries if e.get("kind") == "panorama"}
 
 
 def list_panoramas(folder: Path) -> list[Path]:
@@ -270,9 +268,7 @@ class PanoramaSource:
         height, width = self.size
         camera = Camera(float(self.K[0, 0] / width), 0.5 - 0.5 / width, 0.5 - 0.5 / height, 0.0)
         rotation = rotation_matrix(*self.orientation(key))
-        view = _jitted_view(self.size, self.supersample)(
-            self._panorama(index), rotation, camera
-        )
+        view = _jitted_view(self.size, self.supersample)(self._panorama(index), rotation, camera)
         image = np.clip(np.rint(np.asarray(view) * 255.0), 0, 255).astype(np.uint8)
         return {"image": image, "K": self.K.copy(), "panorama": np.int32(index)}
 
