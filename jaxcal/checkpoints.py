@@ -42,6 +42,8 @@ from flax import nnx
 FORMAT = "jaxcal-train-checkpoint"
 EXPORT_FORMAT = "jaxcal-model"
 VERSION = 1
+# Metadata key of what was measured of a model file after training (read_measurements).
+MEASUREMENTS_KEY = "measurements"
 CHECKPOINT_SUBDIR = "checkpoints"
 _EXPORT_DTYPES = {"bfloat16": jnp.bfloat16, "float16": np.float16, "float32": np.float32}
 
@@ -271,6 +273,31 @@ def export_safetensors(src_path, out_path, *, dtype: str = "bfloat16") -> pathli
     step = training_step(src_path)
     metadata = {"config": json.dumps(config)} | ({} if step is None else {"step": str(step)})
     return _write_model_file(_stored_tensors(model, dtype), out_path, **metadata)
+
+
+def read_measurements(path) -> dict:
+    """What was measured of the model file at ``path`` on validation sets and stored with it
+    (:func:`with_measurements`): JSON ``{"spread_temperature": {name: t}, ...}``; ``{}`` for
+    files without, ensembles, and checkpoints."""
+    path = pathlib.Path(path)
+    if not path.is_file():
+        return {}
+    from safetensors import safe_open
+
+    with safe_open(str(path), "np") as handle:
+        text = (handle.metadata() or {}).get(MEASUREMENTS_KEY)
+    return {} if text is None else json.loads(text)
+
+
+def with_measurements(src_path, out_path, measurements: dict) -> pathlib.Path:
+    """A copy of the model file ``src_path`` at ``out_path`` (the same path is allowed) whose
+    metadata also carries ``measurements`` (merged over what it held)."""
+    src_path = pathlib.Path(src_path)
+    metadata, tensors = _read_safetensors(src_path)
+    merged = read_measurements(src_path) | dict(measurements)
+    metadata = {k: v for k, v in metadata.items() if k not in ("format", "version")}
+    metadata[MEASUREMENTS_KEY] = json.dumps(merged, sort_keys=True)
+    return _write_model_file(tensors, out_path, **metadata)
 
 
 def export_ensemble(src_paths, out_path, *, dtype: str = "bfloat16") -> pathlib.Path:

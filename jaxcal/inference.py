@@ -142,17 +142,25 @@ def predict_cameras(
     *,
     mirror: bool = False,
     input_blur: float = 0.0,
-) -> Camera:
+) -> tuple[Camera, Camera | None]:
     """The network's calibration of ``images (B, H, W, 3)``, in the images' own normalized
-    convention: a :class:`Camera` with ``(B,)`` fields. ``mirror`` averages it with the
-    mirrored images' (:func:`mirror_averaged`); ``input_blur`` is the network's training
-    config's (:func:`network_input`). Pure; jit it with ``net_hw``, ``mirror``, ``input_blur``
-    static."""
+    convention: a :class:`Camera` with ``(B,)`` fields, and for a network with spread heads its
+    Laplace scales in the same units as a :class:`Camera` of spreads (``None`` without).
+    ``mirror`` averages both with the mirrored images' (:func:`mirror_averaged`);
+    ``input_blur`` is the network's training config's (:func:`network_input`). Pure; jit it
+    with ``net_hw``, ``mirror``, ``input_blur`` static."""
     model = nnx.merge(graphdef, state)
     x = network_input(images, net_hw, input_blur=input_blur)
     outputs = mirror_averaged(model, x) if mirror else model(x, train=False)
     at_network = Camera(*(outputs[name].astype(jnp.float32) for name in PARAMETER_NAMES))
-    return at_network.from_network(images.shape[1:3], net_hw)
+    camera = at_network.from_network(images.shape[1:3], net_hw)
+    if "spread_f" not in outputs:
+        return camera, None
+    # The conversion is affine per field: a spread maps as the difference it makes.
+    shifted = Camera(*(getattr(at_network, n) + outputs[f"spread_{n}"] for n in PARAMETER_NAMES))
+    moved = shifted.from_network(images.shape[1:3], net_hw)
+    spreads = Camera(*(getattr(moved, n) - getattr(camera, n) for n in PARAMETER_NAMES))
+    return camera, spreads
 
 
 class Predictor:
@@ -164,11 +172,27 @@ class Predictor:
       net_hw: the network input size ``(h, w)``.
       input_blur: the Gaussian sigma every input is blurred to (``TrainConfig.input_blur``).
       trained_focal_range: ``(low, high)``, the ``f`` its training cameras were drawn from.
+      has_spread: whether the network predicts spreads (:meth:`estimate` gives them).
+      spread_temperature: ``{name: t}`` the raw spreads are multiplied by (measured on
+        validation sets and stored in the model file, ``measurements["spread_temperature"]``;
+        1 where none was stored).
       traces: how many times the prediction has been traced (one per new input shape).
     """
 
-    def __init__(self, model: nnx.Module, config: dict, checkpoint: str, *, mirror: bool = False):
+    def __init__(
+        self,
+        model: nnx.Module,
+        config: dict,
+        checkpoint: str,
+        *,
+        mirror: bool = False,
+        measurements: dict | None = None,
+    ):
         self.config = config
+        self.measurements = dict(measurements or {})
+        self.has_spread = bool(config.get("spread", False))
+        stored = self.measurements.get("spread_temperature", {})
+        self.spread_temperature = {n: float(stored.get(n, 1.0)) for n in PARAMETER_NAMES}
         self._mirror = bool(mirror)
         self.checkpoint = checkpoint
         self.net_hw = tuple(int(v) for v in config["image_hw"])
@@ -222,7 +246,18 @@ class Predictor:
 
     def predict_checked(self, images) -> Camera:
         """:meth:`__call__` for images :meth:`check_images` has already returned."""
-        return self._predict(self._state, images)
+        return self._predict(self._state, images)[0]
+
+    def estimate(self, images) -> tuple[Camera, Camera | None]:
+        """``(camera, spreads)``: :meth:`__call__`'s camera and, for a network with spread
+        heads, each parameter's calibrated Laplace scale ``b`` (the error's median is ``b ln 2``;
+        the central ``p`` interval is ``value +- b ln(1 / (1 - p))``) as a :class:`Camera` of
+        ``(B,)`` fields; ``None`` without spread heads."""
+        camera, spreads = self._predict(self._state, self.check_images(images))
+        if spreads is None:
+            return camera, None
+        t = self.spread_temperature
+        return camera, Camera(*(getattr(spreads, n) * t[n] for n in PARAMETER_NAMES))
 
 
 def average_cameras(cameras) -> Camera:
@@ -313,8 +348,14 @@ def load_predictor(checkpoint=None, *, mirror: bool = True) -> Predictor | Ensem
                 "(--checkpoint DIR)"
             )
         checkpoint = DEFAULT_CHECKPOINT
+    from jaxcal.checkpoints import read_measurements
+
     loaded = load_models_for_inference(checkpoint)
-    members = [Predictor(model, config, str(checkpoint), mirror=mirror) for model, config in loaded]
+    measurements = read_measurements(checkpoint)
+    members = [
+        Predictor(model, config, str(checkpoint), mirror=mirror, measurements=measurements)
+        for model, config in loaded
+    ]
     return members[0] if len(members) == 1 else EnsemblePredictor(members, str(checkpoint))
 
 

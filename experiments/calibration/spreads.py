@@ -1,0 +1,233 @@
+"""How far to trust each estimate: the spread heads' calibration, coverage and use.
+
+A network trained with spread heads (``TrainConfig.spread``) gives each parameter a Laplace
+scale ``b``; the central ``p`` interval is ``value +- t b ln(1 / (1 - p))`` with a temperature
+``t`` per parameter. ``calibrate`` sets ``t`` on validation sets alone, so that the median of
+``|error| / (t b)`` over them is ``ln 2`` (the 50 % interval covers half of them), and writes a
+copy of the model file with ``t`` in its metadata (:func:`jaxcal.checkpoints.with_measurements`),
+where :meth:`jaxcal.inference.Predictor.estimate` reads it. ``report`` measures, on any sets:
+the coverage of the 50 % and 90 % intervals per parameter, a reliability plot (nominal against
+observed coverage), and the median ``f`` error of the images whose ``f`` spread is under
+:data:`RELIABLE_F_SPREAD` against the rest.
+
+```
+python -m experiments.calibration.spreads calibrate --checkpoint RUN --out MODEL.safetensors \
+    --photos VAL_DIR ... [--synthetic-split val]
+python -m experiments.calibration.spreads report --checkpoint MODEL.safetensors \
+    --photos DIR ... [--synthetic-split test] --out RESULTS_DIR
+```
+
+Sets are named by their folder; ``--synthetic-split S`` adds rendered street views of split
+``S`` (:func:`experiments.calibration.data.synthetic_test_set`, KITTI-like sources, 500
+images for ``test``, 200 for ``val``). Errors are in each parameter's own units (``f``
+normalized by the width), as the spreads are.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+
+from jaxcal.camera import PARAMETER_NAMES
+
+LEVELS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
+# An image's f counts as reliable when its 90 % interval is within +-25 % of f.
+RELIABLE_F_SPREAD = 0.25
+
+
+def estimates(predictor, images, *, batch: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """``(values, spreads)``, each ``(N, 4)`` float64 in :data:`PARAMETER_NAMES` order, the
+    spreads with the predictor's temperature; batches padded to one compiled shape."""
+    values, spreads = [], []
+    for start in range(0, len(images), batch):
+        chunk = np.asarray(images[start : start + batch])
+        count = len(chunk)
+        if count < batch:
+            chunk = np.concatenate([chunk, np.repeat(chunk[-1:], batch - count, axis=0)])
+        camera, spread = predictor.estimate(chunk)
+        if spread is None:
+            raise SystemExit(f"error: {predictor.checkpoint} has no spread heads")
+        for out, fields in ((values, camera), (spreads, spread)):
+            stacked = np.stack(
+                [np.asarray(getattr(fields, n), np.float64) for n in PARAMETER_NAMES]
+            )
+            out.append(stacked.T[:count])
+    return np.concatenate(values), np.concatenate(spreads)
+
+
+def interval_half_width(spreads: np.ndarray, p: float) -> np.ndarray:
+    """Half-width of the central ``p`` interval of a Laplace distribution of scale ``spreads``."""
+    return spreads * math.log(1.0 / (1.0 - p))
+
+
+def temperatures(errors: np.ndarray, spreads: np.ndarray) -> dict[str, float]:
+    """Per parameter, the factor on the spreads that makes the 50 % interval cover half."""
+    ratio = np.abs(errors) / spreads
+    return {n: float(np.median(ratio[:, i]) / math.log(2.0)) for i, n in enumerate(PARAMETER_NAMES)}
+
+
+def coverage(errors: np.ndarray, spreads: np.ndarray, levels=LEVELS) -> dict:
+    """``{name: {p: fraction of |error| <= half-width(p)}}``."""
+    inside = {}
+    for i, name in enumerate(PARAMETER_NAMES):
+        inside[name] = {
+            f"{p:.1f}": float(
+                np.mean(np.abs(errors[:, i]) <= interval_half_width(spreads[:, i], p))
+            )
+            for p in levels
+        }
+    return inside
+
+
+def reliability_split(values, spreads, labels, limit: float = RELIABLE_F_SPREAD) -> dict:
+    """Median relative ``f`` error of the images whose 90 % ``f`` interval is within ``limit``
+    (relative) and of the rest, and how many of each."""
+    f, f_true = values[:, 0], labels[:, 0]
+    error = np.abs(f - f_true) / f_true
+    reliable = interval_half_width(spreads[:, 0], 0.9) / f <= limit
+    summary = {"limit": limit, "reliable": int(reliable.sum()), "rest": int((~reliable).sum())}
+    for key, mask in (("reliable_f", reliable), ("rest_f", ~reliable)):
+        summary[key] = float(np.median(error[mask])) if mask.any() else None
+    return summary
+
+
+def load_sets(photos, synthetic_split: str | None) -> dict:
+    """``{name: TestSet}`` of the folders and the synthetic split asked for."""
+    from experiments.calibration import data
+
+    sets = {}
+    for folder in photos:
+        test_set = data.photos_test_set(folder)
+        sets[Path(folder).expanduser().name] = test_set
+    if synthetic_split:
+        from jaxcal.train import streets_cache_dir
+
+        count = {"test": (50, 2, 5), "val": (20, 2, 5)}[synthetic_split]
+        sets[f"synthetic_{synthetic_split}"] = data.synthetic_test_set(
+            n_scenes=count[0], views_per_scene=count[1], variants=count[2], out_hw=(320, 960),
+            source_hw=(375, 1242), split=synthetic_split, cache_dir=str(streets_cache_dir()),
+        )  # fmt: skip
+    if not sets:
+        raise SystemExit("error: no sets: pass --photos DIR and/or --synthetic-split SPLIT")
+    return sets
+
+
+def measure(predictor, sets: dict) -> dict:
+    """Per set: the values, spreads and labels, each ``(N, 4)``."""
+    measured = {}
+    for name, test_set in sets.items():
+        values, spreads = estimates(predictor, test_set.images)
+        measured[name] = {"values": values, "spreads": spreads, "labels": test_set.labels}
+    return measured
+
+
+def reliability_figure(report: dict, path: Path) -> Path | None:
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        print("reliability plot skipped: matplotlib is not installed", file=sys.stderr)
+        return None
+    names = list(report["sets"])
+    fig, axes = plt.subplots(1, len(names), figsize=(3.2 * len(names), 3.2), squeeze=False)
+    for axis, name in zip(axes[0], names, strict=True):
+        for parameter, observed in report["sets"][name]["coverage"].items():
+            axis.plot(LEVELS, [observed[f"{p:.1f}"] for p in LEVELS], marker=".", label=parameter)
+        axis.plot([0, 1], [0, 1], color="grey", linewidth=0.8)
+        axis.set(title=name, xlabel="nominal", xlim=(0, 1), ylim=(0, 1))
+    axes[0][0].set_ylabel("observed coverage")
+    axes[0][0].legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def report_sets(measured: dict) -> dict:
+    sets = {}
+    for name, m in measured.items():
+        errors = m["values"] - m["labels"]
+        sets[name] = {
+            "images": len(errors),
+            "coverage": coverage(errors, m["spreads"]),
+            "reliability_split": reliability_split(m["values"], m["spreads"], m["labels"]),
+            "median_relative_spread_f": float(np.median(m["spreads"][:, 0] / m["values"][:, 0])),
+        }
+    return sets
+
+
+def markdown(report: dict) -> str:
+    lines = [
+        "| set | images | 50 % covers (f, cx, cy, lam) | 90 % covers (f, cx, cy, lam) | "
+        "f error: reliable (n) / rest (n) |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for name, s in report["sets"].items():
+        c50 = ", ".join(f"{s['coverage'][n]['0.5']:.2f}" for n in PARAMETER_NAMES)
+        c90 = ", ".join(f"{s['coverage'][n]['0.9']:.2f}" for n in PARAMETER_NAMES)
+        r = s["reliability_split"]
+
+        def cell(v):
+            return "-" if v is None else f"{v:.3f}"
+
+        split = f"{cell(r['reliable_f'])} ({r['reliable']}) / {cell(r['rest_f'])} ({r['rest']})"
+        lines.append(f"| {name} | {s['images']} | {c50} | {c90} | {split} |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m experiments.calibration.spreads")
+    parser.add_argument("command", choices=("calibrate", "report"))
+    parser.add_argument("--checkpoint", required=True)
+    parser.add_argument("--photos", nargs="*", default=[], help="calibrated folders")
+    parser.add_argument("--synthetic-split", choices=("val", "test"))
+    parser.add_argument("--out", required=True, help="calibrate: the model file; report: a folder")
+    parser.add_argument("--dtype", default="bfloat16", help="calibrate: the exported dtype")
+    parser.add_argument("--no-mirror", action="store_true")
+    args = parser.parse_args(argv)
+
+    from jaxcal import checkpoints
+    from jaxcal.inference import load_predictor
+
+    out = Path(args.out)
+    source = Path(args.checkpoint)
+    if args.command == "calibrate" and not source.is_file():
+        exported = out.with_suffix(".uncalibrated.safetensors")
+        source = checkpoints.export_safetensors(source, exported, dtype=args.dtype)
+    predictor = load_predictor(source, mirror=not args.no_mirror)
+    sets = load_sets(args.photos, args.synthetic_split)
+    measured = measure(predictor, sets)
+    if args.command == "calibrate":
+        errors = np.concatenate([m["values"] - m["labels"] for m in measured.values()])
+        spreads = np.concatenate([m["spreads"] for m in measured.values()])
+        found = temperatures(errors, spreads)
+        stored = {n: found[n] * predictor.spread_temperature[n] for n in PARAMETER_NAMES}
+        checkpoints.with_measurements(
+            source, out, {"spread_temperature": stored, "spread_calibrated_on": sorted(sets)}
+        )
+        print(json.dumps({"spread_temperature": stored, "sets": sorted(sets)}))
+        return 0
+    out.mkdir(parents=True, exist_ok=True)
+    report = {
+        "checkpoint": str(args.checkpoint),
+        "mirror": not args.no_mirror,
+        "spread_temperature": predictor.spread_temperature,
+        "reliable_f_spread": RELIABLE_F_SPREAD,
+        "sets": report_sets(measured),
+    }
+    (out / "spreads.json").write_text(json.dumps(report, indent=1) + "\n")
+    (out / "spreads.md").write_text(markdown(report))
+    reliability_figure(report, out / "reliability.png")
+    print(markdown(report))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
