@@ -62,6 +62,16 @@ VANISHING_ANGLES_DEG = (55.0, 85.0)
 VANISHING_MIN_SUPPORT = 2.0
 
 
+def network_log_spread(lam: float, lam_spread: float | None) -> float:
+    """The network's expected ``|log(lam / lam_true)|`` for one image: from its own Laplace
+    scale of ``lam`` (a network with spread heads, ``Predictor.estimate``; the median absolute
+    error is ``lam_spread ln 2``, relative to ``|lam|`` to first order), held within
+    ``[0.02, 3]``; :data:`NETWORK_LOG_SPREAD` without one."""
+    if lam_spread is None or not (math.isfinite(lam_spread) and lam_spread > 0) or lam == 0:
+        return NETWORK_LOG_SPREAD
+    return float(min(3.0, max(0.02, lam_spread * math.log(2.0) / abs(lam))))
+
+
 def trusted_vanishing_focal(
     pairs, *, angles_deg=VANISHING_ANGLES_DEG, min_support: float = VANISHING_MIN_SUPPORT
 ) -> dict | None:

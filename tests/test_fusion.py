@@ -178,3 +178,17 @@ def test_spread_experiment_end_to_end_on_line_images(tmp_path):
     assert results["network_spread"] == pytest.approx(np.median(expected))
     assert [row["views"] for row in results["lines_law"]["bins"]] == [3, 3]
     assert "jaxcal.fusion table" in fusion_experiment.markdown(results)
+
+
+def test_a_network_spread_weighs_the_lines_by_the_image():
+    from jaxcal.fusion import NETWORK_LOG_SPREAD, lines_weight, network_log_spread
+
+    # The Laplace scale's median absolute error, relative to lam.
+    assert network_log_spread(-0.4, 0.1) == pytest.approx(0.1 * math.log(2) / 0.4)
+    assert network_log_spread(-0.4, None) == NETWORK_LOG_SPREAD
+    assert network_log_spread(0.0, 0.1) == NETWORK_LOG_SPREAD
+    assert network_log_spread(-0.4, 100.0) == 3.0
+    # An unsure network leaves more to the lines than a sure one.
+    unsure = lines_weight(20, network_spread=network_log_spread(-0.4, 0.4))
+    sure = lines_weight(20, network_spread=network_log_spread(-0.4, 0.02))
+    assert unsure > 0.8 > 0.2 > sure

@@ -150,17 +150,53 @@ def reliability_figure(report: dict, path: Path) -> Path | None:
     return path
 
 
-def report_sets(measured: dict) -> dict:
-    sets = {}
+def fusion_comparison(images, values, spreads, labels) -> dict:
+    """Median relative ``lam`` and ``f`` errors of the fusion with the plumb lines
+    (:func:`jaxcal.fusion.fuse_with_lines`) weighing the network by the constant
+    :data:`jaxcal.fusion.NETWORK_LOG_SPREAD` and by each image's own spread."""
+    from jaxcal.fusion import fuse_with_lines, network_log_spread
+
+    rows = {"constant": [], "learnt": []}
+    for i in range(len(values)):
+        f, cx, cy, lam = (float(v) for v in values[i])
+        image = np.asarray(images[i])
+        own = network_log_spread(lam, float(spreads[i, 3]))
+        for key, options in (("constant", {}), ("learnt", {"network_spread": own})):
+            fused = fuse_with_lines(image, f, cx, cy, lam, **options)
+            rows[key].append((fused["f"], fused["lam"]))
+    summary = {}
+    for key, pairs in rows.items():
+        fused = np.asarray(pairs, np.float64)
+        f_error = np.abs(fused[:, 0] - labels[:, 0]) / labels[:, 0]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            lam_error = np.abs(fused[:, 1] - labels[:, 3]) / np.abs(labels[:, 3])
+        summary[key] = {
+            "f": float(np.median(f_error)),
+            "lam": float(np.median(lam_error[np.isfinite(lam_error)]))
+            if np.isfinite(lam_error).any()
+            else None,
+            "abs_lam": float(np.median(np.abs(fused[:, 1] - labels[:, 3]))),
+        }
+    return summary
+
+
+def report_sets(measured: dict, sets: dict | None = None) -> dict:
+    """Per set: coverage, the reliable/rest split and, with ``sets`` (their images), the
+    fusion with constant against learnt network spreads."""
+    report = {}
     for name, m in measured.items():
         errors = m["values"] - m["labels"]
-        sets[name] = {
+        report[name] = {
             "images": len(errors),
             "coverage": coverage(errors, m["spreads"]),
             "reliability_split": reliability_split(m["values"], m["spreads"], m["labels"]),
             "median_relative_spread_f": float(np.median(m["spreads"][:, 0] / m["values"][:, 0])),
         }
-    return sets
+        if sets is not None:
+            report[name]["fusion"] = fusion_comparison(
+                sets[name].images, m["values"], m["spreads"], m["labels"]
+            )
+    return report
 
 
 def markdown(report: dict) -> str:
@@ -179,6 +215,21 @@ def markdown(report: dict) -> str:
 
         split = f"{cell(r['reliable_f'])} ({r['reliable']}) / {cell(r['rest_f'])} ({r['rest']})"
         lines.append(f"| {name} | {s['images']} | {c50} | {c90} | {split} |")
+    fused = [(name, s["fusion"]) for name, s in report["sets"].items() if "fusion" in s]
+    if fused:
+        lines += [
+            "",
+            "| set | fused with constant spread: f, lam, abs. lam | with learnt spreads |",
+            "| --- | --- | --- |",
+        ]
+        for name, c in fused:
+            cells = [
+                ", ".join(
+                    "-" if c[k][m] is None else f"{c[k][m]:.3f}" for m in ("f", "lam", "abs_lam")
+                )
+                for k in ("constant", "learnt")
+            ]
+            lines.append(f"| {name} | {cells[0]} | {cells[1]} |")
     return "\n".join(lines) + "\n"
 
 
@@ -191,6 +242,9 @@ def main(argv=None) -> int:
     parser.add_argument("--out", required=True, help="calibrate: the model file; report: a folder")
     parser.add_argument("--dtype", default="bfloat16", help="calibrate: the exported dtype")
     parser.add_argument("--no-mirror", action="store_true")
+    parser.add_argument(
+        "--fusion", action="store_true", help="report: also the fusion, constant vs learnt spreads"
+    )
     args = parser.parse_args(argv)
 
     from jaxcal import checkpoints
@@ -220,7 +274,7 @@ def main(argv=None) -> int:
         "mirror": not args.no_mirror,
         "spread_temperature": predictor.spread_temperature,
         "reliable_f_spread": RELIABLE_F_SPREAD,
-        "sets": report_sets(measured),
+        "sets": report_sets(measured, sets if args.fusion else None),
     }
     (out / "spreads.json").write_text(json.dumps(report, indent=1) + "\n")
     (out / "spreads.md").write_text(markdown(report))
