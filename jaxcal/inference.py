@@ -26,6 +26,7 @@ from flax import nnx
 
 from jaxcal import compilation, models, resolution
 from jaxcal.camera import PARAMETER_NAMES, Camera, aspect_crop_box, mirrored_cx
+from jaxcal.validation import as_rgb_batch
 
 DEFAULT_CHECKPOINT = pathlib.Path(__file__).resolve().parent / "assets" / "model.safetensors"
 # A crop smaller than this on its shorter side holds too little image to calibrate.
@@ -198,26 +199,17 @@ class Predictor:
         return self._mirror
 
     def check_images(self, images, name: str = "images"):
-        """``images`` as a ``(B, H, W, 3)`` uint8 or float32 array; ``ValueError`` otherwise."""
-        if not hasattr(images, "dtype"):
-            images = np.asarray(images)
-        if images.ndim == 3:
-            images = images[None]
-        if images.ndim != 4 or images.shape[-1] != 3 or images.shape[0] < 1:
-            raise ValueError(f"{name}: expected (B, H, W, 3) or (H, W, 3), got {images.shape}")
+        """``images`` as a ``(B, H, W, 3)`` uint8 or float32 array in [0, 1], RGB
+        (:func:`jaxcal.validation.as_rgb_batch`: uint16 scaled, grey repeated); ``ValueError``
+        otherwise, float values outside [0, 1] (0-255 floats) included."""
+        images = as_rgb_batch(images, name)
         check_image_size(images.shape[1:3], self.net_hw, name)
-        if images.dtype == np.uint8:
-            return images
-        if not np.issubdtype(images.dtype, np.floating):
-            raise ValueError(f"{name}: dtype must be uint8 or float in [0, 1], got {images.dtype}")
-        images = jnp.asarray(images, jnp.float32)
-        if not bool(jnp.all(jnp.isfinite(images))):
-            raise ValueError(f"{name}: images contain NaN or infinity")
         return images
 
     def __call__(self, images) -> Camera:
-        """``images (B, H, W, 3)`` or ``(H, W, 3)``, uint8 or float in [0, 1] -> :class:`Camera`
-        with ``(B,)`` fields in the images' normalized convention (``(1,)`` for one image)."""
+        """``images (B, H, W, 3)`` or ``(H, W, 3)``, RGB, uint8 or float in [0, 1] (uint16 and
+        grey as :mod:`jaxcal.validation` says) -> :class:`Camera` with ``(B,)`` fields in the
+        images' normalized convention (``(1,)`` for one image)."""
         return self.predict_checked(self.check_images(images))
 
     def predict_checked(self, images) -> Camera:
@@ -302,7 +294,10 @@ def load_predictor(checkpoint=None, *, mirror: bool = True) -> Predictor | Ensem
     ``mirror`` (default) averages each prediction with the mirrored image's
     (:func:`mirror_averaged`: lower ``lam`` and ``f`` errors for the shipped model,
     experiments/calibration/README.md) at twice the network's work; ``False`` gives the network
-    alone."""
+    alone.
+
+    The predictor takes RGB images (``cv2.imread`` gives BGR: convert first), ``uint8`` or
+    float in ``[0, 1]``; anything else is a ``ValueError`` before the network runs."""
     from jaxcal.checkpoints import load_models_for_inference
 
     if checkpoint is None:

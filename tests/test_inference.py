@@ -183,11 +183,24 @@ def test_one_compilation_per_input_shape():
         (np.zeros((64, 192, 4), np.uint8), r"\(B, H, W, 3\)"),
         (np.zeros((64, 192, 3), np.int32), "dtype"),
         (np.full((64, 192, 3), np.nan, np.float32), "NaN"),
+        (np.full((64, 192, 3), 200.0, np.float32), r"\[0, 1\].*divide 0-255 values by 255"),
+        (np.full((64, 192, 3), -0.5, np.float32), r"\[0, 1\]"),
     ],
 )
 def test_bad_images_raise_clear_errors(predictor, images, message):
     with pytest.raises(ValueError, match=message):
         predictor(images)
+
+
+def test_uint16_and_grey_images_read_as_their_8_bit_rgb(predictor):
+    image = _image((64, 192))
+    expected = _fields(predictor(image))
+    wide = image.astype(np.uint16) * 257  # 0-255 -> 0-65535
+    np.testing.assert_allclose(_fields(predictor(wide)), expected, rtol=1e-5, atol=1e-6)
+    grey = image[..., 1]
+    np.testing.assert_allclose(
+        _fields(predictor(grey)), _fields(predictor(np.repeat(grey[..., None], 3, -1))), atol=1e-6
+    )
 
 
 def test_missing_shipped_model_says_how_to_get_one(monkeypatch, tmp_path):

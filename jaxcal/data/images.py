@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import os
 import re
-import tempfile
 import warnings
 from collections.abc import Callable
 from pathlib import Path
@@ -23,6 +22,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from jaxcal import validation
 from jaxcal.camera import Camera, aspect_crop_box
 
 ON_ERROR_CHOICES = ("raise", "skip")
@@ -32,7 +32,8 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
     """Decode an image file to ``uint8 (H, W, 3)`` RGB; ``ValueError`` naming the file if it fails.
 
     Grey images are expanded to three channels, 16-bit ones reduced to 8 bits (OpenCV's
-    ``IMREAD_COLOR``)."""
+    ``IMREAD_COLOR``). A JPEG or PNG cut short is an error, though OpenCV would decode it with
+    grey rows (:func:`jaxcal.validation.truncation_error`)."""
     path = Path(path)
     try:
         data = np.fromfile(path, np.uint8)
@@ -43,6 +44,9 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
     image = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
     if image is None:
         raise ValueError(f"{path}: not a decodable image (empty, truncated or corrupt)")
+    truncated = validation.truncation_error(data)
+    if truncated:
+        raise ValueError(f"{path}: {truncated}")
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
 
 
@@ -56,16 +60,9 @@ def write_png(path: str | os.PathLike, image: np.ndarray) -> None:
 
 
 def write_bytes_atomic(path: Path, data: bytes) -> None:
-    """Write ``data`` to ``path`` through a temporary file in the same folder and a rename."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    handle, temporary = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.")
-    try:
-        with os.fdopen(handle, "wb") as file:
-            file.write(data)
-        os.replace(temporary, path)
-    except BaseException:
-        Path(temporary).unlink(missing_ok=True)
-        raise
+    """Write ``data`` to ``path`` through a temporary file in the same folder and a rename
+    (:func:`jaxcal.validation.write_bytes_atomic`)."""
+    validation.write_bytes_atomic(path, data)
 
 
 # ---- intrinsics through crop and resize ----------------------------------------------------
