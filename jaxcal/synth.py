@@ -184,11 +184,17 @@ def min_feasible_lam(K_src, src_hw, cx, cy, f, *, out_hw):
 def check_source_covers(K_src, src_hw, out_hw, ranges: SynthesisRanges, name: str = "synthesize"):
     """Raise ``ValueError`` unless every principal point in ``ranges`` is feasible without
     distortion at the largest ``f`` (host-side, for concrete ``K_src``): the sampling rule then
-    always finds a feasible camera."""
+    always finds a feasible camera.
+
+    Evaluated eagerly even inside a ``jit`` trace (``jax.ensure_compile_time_eval``), so that a
+    concrete ``K_src`` captured by a jitted or vmapped function is checked like one passed
+    eagerly; a traced ``K_src`` (an argument of the jitted function) cannot be checked on the
+    host and :func:`synthesize` skips the check for it."""
     K_src = np.asarray(K_src, np.float32).reshape(-1, 3, 3)
     corners = [(cx, cy) for cx in ranges.cx for cy in ranges.cy]
     cx, cy = (np.array([c[i] for c in corners], np.float32)[:, None] for i in (0, 1))
-    f_min = np.asarray(min_feasible_focal(K_src[None], src_hw, cx, cy, 0.0, out_hw=out_hw))
+    with jax.ensure_compile_time_eval():
+        f_min = np.asarray(min_feasible_focal(K_src[None], src_hw, cx, cy, 0.0, out_hw=out_hw))
     if np.any(f_min > ranges.f[1]):
         raise ValueError(
             f"{name}: the source field of view (K_src, size {tuple(src_hw)}) is too narrow for "
@@ -308,7 +314,10 @@ def synthesize(
     Args:
       key: a typed PRNG key; the result is a pure function of it and the inputs.
       images: ``(B, H, W, 3)`` pinhole sources, ``uint8`` or float in ``[0, 1]``.
-      K_src: ``(B, 3, 3)`` or ``(3, 3)`` their intrinsics in pixels.
+      K_src: ``(B, 3, 3)`` or ``(3, 3)`` their intrinsics in pixels. Captured or passed, under
+        ``jit`` and ``vmap`` alike; a concrete one is checked to cover the ranges
+        (:func:`check_source_covers`), a traced one is not (a source too narrow then reads
+        outside itself at the widest cameras).
       out_hw: static output size ``(h, w)``.
       ranges: :class:`SynthesisRanges` (static).
       variants: static number of cameras per source (the paper draws 10).

@@ -77,8 +77,13 @@ def check_positive_int(value, name: str) -> int:
 
 def check_intrinsics(K, name: str, *, batched: bool = False):
     """``K`` as a float32 array ``(3, 3)`` (or ``(B, 3, 3)`` with ``batched``), finite with
-    positive focal lengths when concrete."""
-    K = jnp.asarray(K, jnp.float32)
+    positive focal lengths when concrete (captured by a jitted function included: the
+    conversion runs eagerly, so the array stays concrete and checkable)."""
+    if _is_concrete(K):
+        with jax.ensure_compile_time_eval():
+            K = jnp.asarray(K, jnp.float32)
+    else:
+        K = jnp.asarray(K, jnp.float32)
     if K.shape[-2:] != (3, 3) or K.ndim not in ((2, 3) if batched else (2,)):
         expected = "(3, 3) or (B, 3, 3)" if batched else "(3, 3)"
         raise ValueError(f"{name}: K_src must be {expected}, got shape {tuple(K.shape)}")

@@ -398,3 +398,54 @@ def test_cli_reports_which_label_each_draw_keeps_uniform(capsys):
     assert ks["f_first"]["f"] < 0.02 < 0.04 < ks["f_first"]["lam"]
     with pytest.raises(SystemExit):
         synth.main(["--draw", "f_first", "--focal-range", "0.5"])
+
+
+# synthesize however a user writes it: arguments captured (numpy or jax arrays) or passed, under
+# jit, vmap and both; every form gives the eager result.
+def _synth_forms():
+    def call(k, images, K):
+        return synthesize(k, images, K, OUT_HW)
+
+    return {
+        "eager": lambda k, im, K: call(k, im, K),
+        "jit captured numpy": lambda k, im, K: jax.jit(lambda k: call(k, im, K))(k),
+        "jit captured jax": lambda k, im, K: _jit_captured_jax(call, k, im, K),
+        "jit passed": lambda k, im, K: jax.jit(call)(k, im, K),
+        "vmap captured": lambda k, im, K: _first(jax.vmap(lambda k: call(k, im, K))(_two(k))),
+        "jit vmap captured": lambda k, im, K: _first(
+            jax.jit(jax.vmap(lambda k: call(k, im, K)))(_two(k))
+        ),
+        "jit vmap passed": lambda k, im, K: _first(
+            jax.jit(jax.vmap(call, in_axes=(0, None, None)))(_two(k), im, K)
+        ),
+    }
+
+
+def _jit_captured_jax(call, key, images, K):
+    images, K = jnp.asarray(images), jnp.asarray(K)  # device arrays, concrete
+    return jax.jit(lambda k: call(k, images, K))(key)
+
+
+def _two(key):
+    return jnp.stack([key, key])
+
+
+def _first(result):
+    return jax.tree.map(lambda a: a[0], result)
+
+
+@pytest.mark.parametrize("form", list(_synth_forms()))
+def test_synthesize_jits_and_vmaps_with_captured_or_passed_arguments(form):
+    images = np.random.default_rng(0).random((2, *SRC_HW, 3)).astype(np.float32)
+    key = jax.random.key(3)
+    expected_images, expected = synthesize(key, images, K_SMALL, OUT_HW)
+    got_images, got = _synth_forms()[form](key, images, K_SMALL)
+    np.testing.assert_allclose(np.asarray(got_images), np.asarray(expected_images), atol=1e-4)
+    np.testing.assert_allclose(np.asarray(got.f), np.asarray(expected.f), rtol=1e-5)
+
+
+def test_a_narrow_source_captured_under_jit_is_still_refused():
+    images = np.zeros((1, *SRC_HW, 3), np.float32)
+    narrow = jnp.asarray(K_SMALL * np.array([[4, 1, 1], [1, 4, 1], [1, 1, 1]], np.float32))
+    with pytest.raises(ValueError, match="too narrow"):
+        jax.jit(lambda k: synthesize(k, images, narrow, OUT_HW))(jax.random.key(0))
