@@ -124,11 +124,14 @@ def expand_inputs(arguments: list[str]) -> list[Source]:
 
 
 def read_image(path: Path) -> np.ndarray:
-    """``(H, W, 3)`` uint8 RGB; ``InputError`` naming the file if OpenCV cannot decode it."""
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if image is None:
-        raise InputError(f"{path}: cannot read as an image")
-    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+    """``(H, W, 3)`` uint8 RGB (grey expanded, 16-bit reduced to 8 bits); ``InputError`` naming
+    the file if it cannot be decoded or is cut short (:func:`jaxcal.data.images.read_image`)."""
+    from jaxcal.data.images import read_image as decode
+
+    try:
+        return decode(path)
+    except ValueError as error:
+        raise InputError(str(error)) from None
 
 
 def open_video(path: Path) -> cv2.VideoCapture:
@@ -154,10 +157,27 @@ def video_frames(path: Path, *, every: int = 1, max_frames: int | None = None):
                 taken += 1
                 yield index, cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
             index += 1
+        reported = int(capture.get(cv2.CAP_PROP_FRAME_COUNT))
     finally:
         capture.release()
     if taken == 0:
-        raise InputError(f"{path}: video holds no frames")
+        raise InputError(f"{path}: video holds no frames (empty, truncated or corrupt)")
+    if max_frames is None or taken < max_frames:
+        check_video_length(path, index, reported)
+
+
+# Containers estimate their frame count from the duration; a few frames short is not a cut.
+VIDEO_COUNT_SLACK = 0.02
+
+
+def check_video_length(path: Path, decoded: int, reported: int) -> None:
+    """``InputError`` if a video read to its end decoded clearly fewer frames than its container
+    says it holds: the file was cut short (OpenCV stops at the cut without an error)."""
+    if reported > 0 and decoded < reported * (1.0 - VIDEO_COUNT_SLACK) - 1:
+        raise InputError(
+            f"{path}: video ends after {decoded} of the {reported} frames its container lists "
+            "(truncated or corrupt)"
+        )
 
 
 def video_info(path: Path) -> tuple[int, float]:
@@ -392,6 +412,7 @@ def write_undistorted(frames, cameras_of, directory: Path, *, alpha, checkpoint,
     skip the frame."""
     import jax
 
+    from jaxcal.data.images import write_png
     from jaxcal.export import calibration_document, camera_record, write_json
     from jaxcal.warp import undistort_image
 
@@ -411,8 +432,7 @@ def write_undistorted(frames, cameras_of, directory: Path, *, alpha, checkpoint,
             image, _ = new_K(frame.image, camera, new_camera)
         pixels = np.clip(np.round(np.asarray(image) * 255.0), 0, 255).astype(np.uint8)
         name = _undistorted_name(frame, taken)
-        if not cv2.imwrite(str(directory / name), cv2.cvtColor(pixels, cv2.COLOR_RGB2BGR)):
-            raise ValueError(f"{directory / name}: cannot write")
+        write_png(directory / name, pixels)  # atomic: a killed run leaves no half image
         records.append({"path": name, **camera_record(hw, new_camera, source=frame.name)})
         progress()
     document = calibration_document(records, checkpoint=checkpoint, method="undistorted")
@@ -792,11 +812,14 @@ def run(args) -> int:
 
     from jaxcal.export import calibration_document, dumps_document, export_format
     from jaxcal.inference import aggregate_records
+    from jaxcal.validation import write_text_atomic
 
     text_console = Console(stderr=args.json == "-", highlight=False, soft_wrap=True)
     status_console = Console(stderr=True, highlight=False, soft_wrap=True)
     if args.export:
         export_format(args.export, args.format)  # an unknown format fails before the work
+    for line in check_outputs(args):
+        status_console.print(line)
     sources = expand_inputs(args.inputs)
     errors = _Errors(args.skip_errors)
     enable_compilation_cache()
@@ -823,12 +846,13 @@ def run(args) -> int:
         records, checkpoint=checkpoint, method=args.method, mirror_averaged=mirror_averaged,
         aggregate=aggregate, skipped=errors.skipped,
     )  # fmt: skip
+    # The result is on the terminal before any file is written: a failed write loses no work.
+    if not args.quiet:
+        _print_summary(text_console, records, aggregate)
     if args.json == "-":
         sys.stdout.write(dumps_document(document))
     elif args.json:
-        Path(args.json).write_text(dumps_document(document))
-    if not args.quiet:
-        _print_summary(text_console, records, aggregate)
+        write_text_atomic(args.json, dumps_document(document))
     if args.export:
         _export(args, sources, records, aggregate, text_console)
     if args.undistort:
@@ -850,6 +874,23 @@ def run(args) -> int:
             f"skipped {len(errors.skipped)} unreadable input(s){_skipped_note(errors)}"
         )
     return 0
+
+
+def check_outputs(args) -> list[str]:
+    """Check every output path before the work (:mod:`jaxcal.validation`): each file's folder
+    exists or is created, is writable, and the name is not a folder; ``--undistort`` is a folder
+    or can be made one. Returns a line for each folder created; ``ValueError`` naming the
+    option and path otherwise."""
+    from jaxcal.validation import check_output_dir, check_output_file
+
+    created = []
+    if args.json and args.json != "-":
+        created.append(check_output_file(args.json, "--json"))
+    if args.export:
+        created.append(check_output_file(args.export, "--export"))
+    if args.undistort:
+        created.append(check_output_dir(args.undistort, "--undistort"))
+    return [line for line in created if line]
 
 
 def _skipped_note(errors: _Errors) -> str:
@@ -879,6 +920,10 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as error:
         message = str(error).strip().splitlines()
         print(f"{parser.prog}: error: {message[0] if message else error}", file=sys.stderr)
+        return 1
+    except OSError as error:  # a file system failure outside the checked writes
+        where = f"{error.filename}: " if error.filename else ""
+        print(f"{parser.prog}: error: {where}{error.strerror or error}", file=sys.stderr)
         return 1
 
 

@@ -252,12 +252,14 @@ def _as_stored(value, dtype: str) -> np.ndarray:
 
 def _write_model_file(tensors: dict, out_path, **metadata: str) -> pathlib.Path:
     """``tensors`` to the jaxcal model file ``out_path``, ``metadata`` beside the format's own."""
-    from safetensors.numpy import save_file
+    from safetensors.numpy import save
+
+    from jaxcal.validation import write_bytes_atomic
 
     out_path = pathlib.Path(out_path)
-    out_path.parent.mkdir(parents=True, exist_ok=True)
     header = {"format": EXPORT_FORMAT, "version": str(VERSION)} | metadata
-    save_file(tensors, str(out_path), metadata=header)
+    # Through a temporary file and a rename: a killed export leaves no half-written model.
+    write_bytes_atomic(out_path, save(tensors, metadata=header))
     return out_path
 
 

@@ -39,6 +39,7 @@ from pathlib import Path
 import numpy as np
 
 from jaxcal.camera import Camera
+from jaxcal.validation import write_text_atomic
 
 SCHEMA_VERSION = 1
 EXPORT_FORMATS = ("opencv", "orbslam2", "orbslam3", "colmap")
@@ -311,8 +312,8 @@ def dumps_document(document: dict) -> str:
 
 
 def write_json(path: str | os.PathLike, document: dict) -> None:
-    """Write a calibration document to ``path`` (validated first)."""
-    Path(path).write_text(dumps_document(document))
+    """Write a calibration document to ``path`` (validated first; atomically)."""
+    write_text_atomic(path, dumps_document(document))
 
 
 def read_json(path: str | os.PathLike) -> dict:
@@ -363,7 +364,7 @@ def write_opencv_yaml(path, camera: Camera, hw: tuple[int, int], *, grid: int = 
         + f"division_lambda: {_yaml_number(camera.lam)}\n"
         + f"fit_max_error_px: {_yaml_number(max_error_px)}\n"
     )
-    Path(path).write_text(text)
+    write_text_atomic(path, text)
     return max_error_px
 
 
@@ -423,7 +424,7 @@ def write_orbslam_yaml(
         f"Camera.fps: {fps_text}",
         f"Camera.RGB: {int(rgb)}",
     ]
-    Path(path).write_text("\n".join(lines) + "\n" + _ORB_SETTINGS)
+    write_text_atomic(path, "\n".join(lines) + "\n" + _ORB_SETTINGS)
     return max_error_px
 
 
@@ -465,7 +466,7 @@ def export_calibration(
     if not cameras:
         raise ValueError(f"{path}: no camera to export")
     if fmt == "colmap":
-        Path(path).write_text(colmap_cameras_text(cameras))
+        write_text_atomic(path, colmap_cameras_text(cameras))
         return 0.0
     if len(cameras) != 1:
         raise ValueError(

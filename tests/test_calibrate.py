@@ -336,7 +336,7 @@ def test_unreadable_file_fails_or_is_skipped_and_counted(tmp_path, capsys, check
     (folder / "0_broken.png").write_bytes(b"\x89PNG not really")
     _write_png(folder / "1_good.png", _smooth_image(HW, 3))
     code, _, err = _run(capsys, folder, "--checkpoint", checkpoint)
-    _one_line_error(code, err, "0_broken.png: cannot read as an image")
+    _one_line_error(code, err, "0_broken.png: not a decodable image")
     code, out, err = _run(
         capsys, folder, "--checkpoint", checkpoint, "--skip-errors", "--json", "-"
     )
@@ -344,8 +344,8 @@ def test_unreadable_file_fails_or_is_skipped_and_counted(tmp_path, capsys, check
     document = export.validate_document(json.loads(out))
     assert [r["path"] for r in document["images"]] == [str(folder / "1_good.png")]
     assert document["skipped"] == [
-        {"path": str(folder / "0_broken.png"), "error": f"{folder / '0_broken.png'}: cannot "
-         "read as an image"}
+        {"path": str(folder / "0_broken.png"), "error": f"{folder / '0_broken.png'}: not a "
+         "decodable image (empty, truncated or corrupt)"}
     ]  # fmt: skip
     assert "skipped 1" in err
 

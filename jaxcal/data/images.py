@@ -41,12 +41,12 @@ def read_image(path: str | os.PathLike) -> np.ndarray:
         raise ValueError(f"{path}: image file not found") from None
     except OSError as error:
         raise ValueError(f"{path}: cannot read image file ({error.strerror})") from None
-    image = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
-    if image is None:
-        raise ValueError(f"{path}: not a decodable image (empty, truncated or corrupt)")
     truncated = validation.truncation_error(data)
     if truncated:
         raise ValueError(f"{path}: {truncated}")
+    image = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
+    if image is None:
+        raise ValueError(f"{path}: not a decodable image (empty, truncated or corrupt)")
     return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
 
 
