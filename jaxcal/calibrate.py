@@ -53,7 +53,6 @@ import sys
 from collections.abc import Iterator
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from jaxcal.export import EXPORT_FORMATS
@@ -134,7 +133,10 @@ def read_image(path: Path) -> np.ndarray:
         raise InputError(str(error)) from None
 
 
-def open_video(path: Path) -> cv2.VideoCapture:
+def open_video(path: Path):
+    """An open ``cv2.VideoCapture`` of ``path``; ``InputError`` naming it otherwise."""
+    import cv2
+
     capture = cv2.VideoCapture(str(path))
     if not capture.isOpened():
         capture.release()
@@ -144,6 +146,8 @@ def open_video(path: Path) -> cv2.VideoCapture:
 
 def video_frames(path: Path, *, every: int = 1, max_frames: int | None = None):
     """``(index, image RGB)`` of every ``every``-th frame, at most ``max_frames`` of them."""
+    import cv2
+
     capture = open_video(path)
     try:
         index = taken = 0
@@ -182,6 +186,8 @@ def check_video_length(path: Path, decoded: int, reported: int) -> None:
 
 def video_info(path: Path) -> tuple[int, float]:
     """``(frame count, frames per second)`` as the container reports them (0 if unknown)."""
+    import cv2
+
     capture = open_video(path)
     try:
         return int(capture.get(cv2.CAP_PROP_FRAME_COUNT)), float(capture.get(cv2.CAP_PROP_FPS))

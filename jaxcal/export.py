@@ -35,11 +35,14 @@ import json
 import math
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from jaxcal.camera import Camera
 from jaxcal.validation import write_text_atomic
+
+if TYPE_CHECKING:  # jax loads only when a camera is built: `--help` stays fast
+    from jaxcal.camera import Camera
 
 SCHEMA_VERSION = 1
 EXPORT_FORMATS = ("opencv", "orbslam2", "orbslam3", "colmap")
@@ -241,6 +244,8 @@ def pixel_K(hw: tuple[int, int], f, cx, cy) -> list[list[float]] | None:
     """The pixel intrinsic matrix as nested lists (``None`` when ``f`` is unknown)."""
     if f is None:
         return None
+    from jaxcal.camera import Camera
+
     f_px, cx_px, cy_px = Camera(float(f), float(cx), float(cy), 0.0).pixel_params(hw)
     return [[f_px, 0.0, cx_px], [0.0, f_px, cy_px], [0.0, 0.0, 1.0]]
 
@@ -279,6 +284,8 @@ def camera_from_record(record: dict, *, source: str = "calibration") -> tuple[Ca
     for key in ("f", "lam"):
         if record.get(key) is None:
             raise ValueError(f"{source}: {key} is unknown (null), so there is no full camera")
+    from jaxcal.camera import Camera
+
     camera = Camera(*(float(record[key]) for key in ("f", "cx", "cy", "lam")))
     return camera, (int(record["height"]), int(record["width"]))
 

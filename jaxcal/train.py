@@ -733,14 +733,37 @@ class _Run:
         return step % self.config.checkpoint_every_steps == 0 or step == self.total_steps
 
 
-def _check_workdir(manager, workdir, config: TrainConfig, resume: bool) -> None:
+def _check_workdir(manager, workdir, config: TrainConfig, resume: bool) -> bool:
+    """Whether ``workdir`` holds checkpoints of this run (same config); ``ValueError`` where it
+    holds another run's (or, with ``resume``, a different config's)."""
     if resume:
         stored = config_from_dict(checkpoints.restore_meta(manager)["config"])
         check_resumable(stored, config)
-    elif manager.latest_step() is not None:
+        return True
+    if manager.latest_step() is None:
+        return False
+    try:
+        check_resumable(config_from_dict(checkpoints.restore_meta(manager)["config"]), config)
+    except (ValueError, checkpoints.CheckpointError):
         raise ValueError(
             f"{workdir} already holds checkpoints: pass --resume, or choose a new --workdir"
-        )
+        ) from None
+    return True
+
+
+def finished_message(workdir: pathlib.Path, step: int, *, curves: pathlib.Path | None) -> str:
+    """Where a finished run's model and curves are, and how to use the model."""
+    model = workdir / checkpoints.CHECKPOINT_SUBDIR
+    drawn = (
+        f"curves {curves}"
+        if curves is not None
+        else "curves not drawn (matplotlib is missing: pip install matplotlib)"
+    )
+    return (
+        f"training complete at step {step}: model in {model} (use it with python -m "
+        f"jaxcal.calibrate IMAGE --checkpoint {workdir}, or export one file with python -m "
+        f"jaxcal.checkpoints export {workdir} OUT.safetensors); {drawn}"
+    )
 
 
 def _check_sources(config: TrainConfig, source, mesh: Mesh) -> None:
@@ -820,9 +843,7 @@ def train_and_evaluate(
         workdir / checkpoints.CHECKPOINT_SUBDIR, max_to_keep=config.keep_checkpoints
     )
     try:
-        _check_workdir(manager, workdir, config, resume)
-        if primary:
-            write_config(workdir, config, command)
+        same_run = _check_workdir(manager, workdir, config, resume)
         mesh = make_mesh() if mesh is None else mesh
         train_source = make_data_source(config, "train") if train_source is None else train_source
         if config.cache_sources:
@@ -834,6 +855,17 @@ def train_and_evaluate(
             config, train_source, num_records=num_sources, distributed=distributed
         )
         total_steps = config.total_steps(num_sources)
+        done = manager.latest_step() if same_run else None
+        if done is not None and done >= total_steps:
+            curves = workdir / "curves.png"
+            console.log(finished_message(workdir, done, curves=curves if curves.exists() else None))
+            return {"step": done, "final_val": None, "interrupted": None, "complete": True}
+        if same_run and not resume:
+            raise ValueError(
+                f"{workdir} already holds checkpoints: pass --resume, or choose a new --workdir"
+            )
+        if primary:
+            write_config(workdir, config, command)
         graphdef, _, state = create_train_state(
             config, key=jax.random.key(config.seed), total_steps=total_steps, shapes_only=resume
         )
@@ -911,8 +943,7 @@ def _loop(run: _Run, graphdef, state: TrainState, val_source, show_progress, unt
         console.log(f"signal {signum}: saved step {step} in {run.manager.directory}")
     elif step == run.total_steps and run.log.enabled:
         curves = plot_curves(run.log.records(), run.workdir / "curves.png")
-        if curves is not None:
-            console.log(f"training curves: {curves}")
+        console.log(finished_message(run.workdir, step, curves=curves))
     return {"step": step, "final_val": last_val, "interrupted": signum}
 
 

@@ -125,6 +125,17 @@ def test_resume_refuses_a_different_run(tmp_path):
         _run(tmp_path / "empty", resume=True)
 
 
+def test_a_finished_run_says_so_when_run_or_resumed_again(tmp_path, capsys):
+    first = _run(tmp_path / "run")
+    assert "training complete at step" in capsys.readouterr().err
+    for resume in (True, False):
+        again = _run(tmp_path / "run", resume=resume)
+        assert again["complete"] and again["step"] == first["step"]
+        err = capsys.readouterr().err
+        assert f"training complete at step {first['step']}" in err
+        assert "checkpoints export" in err
+
+
 def test_config_round_trips_through_json_with_its_augmentation():
     config = dataclasses.replace(CONFIG, augment=AugmentConfig(p_jpeg=0.25, blur_sigma=(0.1, 0.5)))
     restored = config_from_dict(json.loads(json.dumps(config.to_json_dict())))
