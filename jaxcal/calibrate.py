@@ -224,7 +224,16 @@ def _fused_record(image: np.ndarray, record: dict) -> dict:
         image.shape[:2], f=fusion["f"], cx=record["cx"], cy=record["cy"], lam=fusion["lam"]
     )
     kept = ("network_f", "vanishing_f", "network_lam", "lines_lam", "n_curves", "weight")
-    return {**record, **fused, "fusion": {key: fusion[key] for key in kept}}
+    result = {**record, **fused, "fusion": {key: fusion[key] for key in kept}}
+    return with_warnings(result)
+
+
+def with_warnings(record: dict) -> dict:
+    """``record`` with ``warnings`` (:func:`jaxcal.fusion.evidence_warnings`) where it has any."""
+    from jaxcal.fusion import evidence_warnings
+
+    warnings = evidence_warnings(record)
+    return {**record, "warnings": warnings} if warnings else record
 
 
 def _network_records(
@@ -875,6 +884,8 @@ def run(args) -> int:
     )
     if note:
         status_console.print(note)
+    for line in warning_lines(records, aggregate):
+        status_console.print(line)
     if errors.skipped:
         status_console.print(
             f"skipped {len(errors.skipped)} unreadable input(s){_skipped_note(errors)}"
@@ -897,6 +908,17 @@ def check_outputs(args) -> list[str]:
     if args.undistort:
         created.append(check_output_dir(args.undistort, "--undistort"))
     return [line for line in created if line]
+
+
+def warning_lines(records: list[dict], aggregate: dict | None) -> list[str]:
+    """One line per image whose record carries ``warnings`` (at most :data:`_LISTED_FRAMES`,
+    then a count); for a sequence, only the frames its aggregate was taken over."""
+    used = records[: aggregate["n"]] if aggregate is not None else records
+    warned = [r for r in used if r.get("warnings")]
+    lines = [f"warning: {r['path']}: {'; '.join(r['warnings'])}" for r in warned[:_LISTED_FRAMES]]
+    if len(warned) > _LISTED_FRAMES:
+        lines.append(f"warning: {len(warned) - _LISTED_FRAMES} more frames warned (see --json)")
+    return lines
 
 
 def _skipped_note(errors: _Errors) -> str:

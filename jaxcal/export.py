@@ -87,6 +87,8 @@ _IMAGE = {
                 "weight": {"type": "number", "minimum": 0, "maximum": 1},
             },
         },
+        # Where the evidence disagrees or is thin (jaxcal.fusion.evidence_warnings).
+        "warnings": {"type": "array", "items": {"type": "string"}},
     },
 }
 _ESTIMATE = {

@@ -162,3 +162,51 @@ def fuse_with_lines(
         "n_curves": int(lines["n_curves"]),
         "weight": weight,
     }
+
+
+# ---- where the evidence disagrees ---------------------------------------------------------
+
+# From this many straight curves the lines read lam about as well as the network
+# (LINES_LOG_SPREAD): a reading of theirs against the network's is then a real disagreement.
+AGREEING_CURVES = 20
+# Below this many curves the lines' spread is ten times the network's: they cannot check it.
+CHECKING_CURVES = 12
+# A |lam| from here on bends the image's corners by many pixels: a correction worth checking.
+STRONG_LAM = 0.5
+
+
+def evidence_warnings(record: dict, lam_range: tuple[float, float] = (-1.0, 0.0)) -> list[str]:
+    """One-line warnings where a fused ``record`` (``calibrate``'s, with its ``fusion``) rests on
+    evidence that disagrees or is thin; ``[]`` where it does not.
+
+    The policy they explain (:func:`fuse_lam`): ``lam`` is the inverse-variance mix of the
+    network and the plumb lines where both read barrel distortion; otherwise the network's,
+    since the lines' failure mode is a few bent curves straightened the wrong way. The warnings
+    say when that choice was made against strong lines, when ``lam`` lies outside the network's
+    trained ``lam_range``, and when a strong correction has too few curves to check it."""
+    fusion = record.get("fusion") or {}
+    lam, n_curves = record.get("lam"), int(fusion.get("n_curves", 0))
+    lines_lam, network_lam = fusion.get("lines_lam"), fusion.get("network_lam")
+    warnings = []
+    if (
+        lines_lam is not None
+        and network_lam is not None
+        and n_curves >= AGREEING_CURVES
+        and (lines_lam >= 0) != (network_lam >= 0)
+    ):
+        warnings.append(
+            f"the plumb lines ({n_curves} straight curves) read lam {lines_lam:+.3f}, the "
+            f"network {network_lam:+.3f}: the network's kept (the lines are fused only where "
+            "both read barrel distortion)"
+        )
+    if lam is not None and not lam_range[0] <= lam <= lam_range[1]:
+        warnings.append(
+            f"lam {lam:+.3f} is outside the network's trained range [{lam_range[0]:g}, "
+            f"{lam_range[1]:g}]"
+        )
+    if lam is not None and abs(lam) >= STRONG_LAM and n_curves < CHECKING_CURVES:
+        warnings.append(
+            f"lam {lam:+.3f} is a strong correction with only {n_curves} straight curves to "
+            "check it: it rests on the network alone"
+        )
+    return warnings

@@ -178,3 +178,37 @@ def test_spread_experiment_end_to_end_on_line_images(tmp_path):
     assert results["network_spread"] == pytest.approx(np.median(expected))
     assert [row["views"] for row in results["lines_law"]["bins"]] == [3, 3]
     assert "jaxcal.fusion table" in fusion_experiment.markdown(results)
+
+
+def _fused(lam, network_lam, lines_lam, n_curves):
+    fusion = {"network_lam": network_lam, "lines_lam": lines_lam, "n_curves": n_curves}
+    return {"lam": lam, "fusion": fusion}
+
+
+def test_evidence_warnings_name_each_disagreement_and_are_silent_otherwise():
+    from jaxcal.fusion import evidence_warnings
+
+    assert evidence_warnings(_fused(-0.4, -0.45, -0.35, 60)) == []
+    (against,) = evidence_warnings(_fused(-0.4, -0.4, 0.2, 95))
+    assert "95 straight curves" in against and "network's kept" in against
+    (thin,) = evidence_warnings(_fused(-0.71, -0.71, None, 7))
+    assert "only 7 straight curves" in thin
+    (outside,) = evidence_warnings(_fused(-1.3, -1.3, -1.3, 40))
+    assert "outside the network's trained range" in outside
+
+
+def test_a_record_with_warnings_is_a_valid_document():
+    from jaxcal import calibrate, export
+
+    record = {
+        "path": "a.png",
+        **export.calibration_record((120, 360), f=0.6, cx=0.5, cy=0.5, lam=-0.71),
+        "fusion": {
+            "network_f": 0.6, "vanishing_f": None, "network_lam": -0.71, "lines_lam": None,
+            "n_curves": 7, "weight": 0.0,
+        },
+    }  # fmt: skip
+    record = calibrate.with_warnings(record)
+    document = export.calibration_document([record], checkpoint="x", method="fused")
+    assert document["images"][0]["warnings"]
+    assert calibrate.warning_lines([record], None)[0].startswith("warning: a.png: lam -0.710")
