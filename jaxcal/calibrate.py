@@ -549,7 +549,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--skip-errors", action="store_true", help="skip unreadable inputs and count them"
     )
-    parser.add_argument("--quiet", action="store_true", help="no progress bar or listing")
+    parser.add_argument(
+        "--all-frames",
+        action="store_true",
+        help="a sequence: every frame through the network (default: only the --sequence-frames "
+        "its result is taken over)",
+    )
+    parser.add_argument("--quiet", action="store_true", help="the result alone, no progress bar")
     return parser
 
 
@@ -647,8 +653,8 @@ def _export_cameras(records: list[dict], aggregate: dict | None):
         ) from None
 
 
-def _calibrate_all(args, sources, predictor, errors, progress) -> list[dict]:
-    """The JSON record of every readable input frame, in order."""
+def _calibrate_all(args, sources, predictor, errors, progress, *, limit=None) -> list[dict]:
+    """The JSON record of every readable input frame, in order (the first ``limit`` only)."""
     frames = iter_frames(sources, every=args.every, max_frames=args.max_frames, on_error=errors)
     if predictor is not None:
         estimates = _network_records(
@@ -664,6 +670,9 @@ def _calibrate_all(args, sources, predictor, errors, progress) -> list[dict]:
     for record in estimates:
         records.append(record)
         progress()
+        if limit is not None and len(records) >= limit:
+            estimates.close()  # the frames after these are never decoded
+            break
     if not records:
         raise ValueError("no input could be calibrated" + _skipped_note(errors))
     return records
@@ -745,8 +754,7 @@ def _print_summary(console, records: list[dict], aggregate: dict | None) -> None
     if len(records) > _LISTED_FRAMES:
         console.print(f"... {len(records) - _LISTED_FRAMES} more (see --json)")
     if aggregate is not None:
-        how = f"{aggregate['method']} of {aggregate['n']} frames"
-        console.print(f"sequence ({how}): {_describe(aggregate)}")
+        console.print(f"sequence ({aggregate_sources(aggregate)}): {_describe(aggregate)}")
         alternative = {**aggregate["alternative"], "width": aggregate["width"]}
         console.print(f"  {alternative['method']}: {_describe(alternative)}")
         spread = ", ".join(f"{k} {v['mad']:.3g}" for k, v in aggregate["spread"].items())
@@ -760,6 +768,27 @@ def _print_summary(console, records: list[dict], aggregate: dict | None) -> None
             )
         if "lines_failed" in aggregate:
             console.print(f"  lam and c per frame: no plumb-line fit ({aggregate['lines_failed']})")
+
+
+def aggregate_sources(aggregate: dict) -> str:
+    """What each number of a sequence's aggregate comes from, in words."""
+    how = f"{aggregate['method']} of {aggregate['n']} frames"
+    if "distortion" not in aggregate:
+        return f"each the per-frame {how}"
+    fit = aggregate["distortion"]
+    return (
+        f"f the per-frame {how}; lam, cx, cy one plumb-line fit to {fit['n_curves']} curves "
+        f"pooled over {fit['n_frames']} frames"
+    )
+
+
+def _print_result(console, records: list[dict], aggregate: dict | None) -> None:
+    """The result alone (``--quiet``): the sequence's line, else one line per image."""
+    if aggregate is not None:
+        console.print(_describe(aggregate))
+        return
+    for record in records:
+        console.print(f"{record['path']}: {_describe(record)}")
 
 
 def focal_edge_note(records: list[dict], aggregate: dict | None, focal_range) -> str | None:
@@ -805,9 +834,11 @@ def _undistort_all(args, sources, records, aggregate, checkpoint, progress) -> i
     fixed = record_camera(aggregate) if aggregate is not None else None
 
     def cameras_of(frame):
+        if fixed is not None:  # a sequence: every frame, calibrated or not, takes its camera
+            return fixed
         if frame.name not in by_name:  # skipped in the first pass
             return None
-        return fixed or record_camera(by_name[frame.name])
+        return record_camera(by_name[frame.name])
 
     frames = iter_frames(
         sources, every=args.every, max_frames=args.max_frames, on_error=_Errors(skip=True)
@@ -847,11 +878,17 @@ def run(args) -> int:
     mirror_averaged = predictor.mirror if predictor is not None else None
     total = _expected_frames(sources, args.every, args.max_frames)
     show_progress = not args.quiet and total > 1
+    sequence = args.sequence or any(s.kind == "video" for s in sources)
+    # A sequence's result is set by its first frames: only those go through the network.
+    limit = args.sequence_frames if sequence and not args.all_frames else None
+    calibrated = total if limit is None else min(total, limit)
     with _progress(status_console, show_progress) as bar:
-        task = bar.add_task("calibrating", total=total or None)
-        records = _calibrate_all(args, sources, predictor, errors, lambda: bar.advance(task))
+        task = bar.add_task("calibrating", total=calibrated or None)
+        records = _calibrate_all(
+            args, sources, predictor, errors, lambda: bar.advance(task), limit=limit
+        )
     aggregate = None
-    if args.sequence or any(s.kind == "video" for s in sources):
+    if sequence:
         aggregate = aggregate_records(records, first=args.sequence_frames, method=args.aggregate)
         if _pools_lines(args):
             aggregate = _lines_aggregate(args, sources, records, aggregate)
@@ -862,7 +899,9 @@ def run(args) -> int:
         aggregate=aggregate, skipped=errors.skipped,
     )  # fmt: skip
     # The result is on the terminal before any file is written: a failed write loses no work.
-    if not args.quiet:
+    if args.quiet:
+        _print_result(text_console, records, aggregate)
+    else:
         _print_summary(text_console, records, aggregate)
     if args.json == "-":
         sys.stdout.write(dumps_document(document))
@@ -872,7 +911,7 @@ def run(args) -> int:
         _export(args, sources, records, aggregate, text_console)
     if args.undistort:
         with _progress(status_console, show_progress) as bar:
-            task = bar.add_task("undistorting", total=len(records))
+            task = bar.add_task("undistorting", total=total if aggregate else len(records))
             written = _undistort_all(
                 args, sources, records, aggregate, checkpoint, lambda: bar.advance(task)
             )

@@ -474,3 +474,21 @@ def test_an_ensemble_file_calibrates_as_the_average_of_its_members(tmp_path, cap
     for key in ("cx", "cy", "lam"):
         mean = 0.5 * (readings["one"][key] + readings["two"][key])
         assert readings["pair"][key] == pytest.approx(mean, rel=1e-5, abs=1e-7)
+
+
+def test_a_video_sends_only_its_aggregated_frames_through_the_network(tmp_path, capsys, checkpoint):
+    frames = [_smooth_image(HW, seed) for seed in range(6)]
+    video = _write_video(tmp_path / "drive.avi", frames)
+    common = [video, "--checkpoint", checkpoint, "--method", "network", "--sequence-frames", "3"]
+    code, out, err = _run(capsys, *common, "--json", "-")
+    assert code == 0, err
+    assert len(json.loads(out)["images"]) == 3
+    code, out, err = _run(capsys, *common, "--json", "-", "--all-frames")
+    assert code == 0, err
+    assert len(json.loads(out)["images"]) == 6
+    code, out, err = _run(capsys, *common)
+    assert "(each the per-frame median of 3 frames)" in out
+    code, out, err = _run(capsys, *common, "--quiet")
+    assert code == 0 and out.startswith("f=") and len(out.strip().splitlines()) == 1, out
+    code, out, err = _run(capsys, *common, "--undistort", tmp_path / "und")
+    assert "wrote 6 undistorted images" in out
