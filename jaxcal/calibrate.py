@@ -53,7 +53,6 @@ import sys
 from collections.abc import Iterator
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from jaxcal.export import EXPORT_FORMATS
@@ -124,14 +123,20 @@ def expand_inputs(arguments: list[str]) -> list[Source]:
 
 
 def read_image(path: Path) -> np.ndarray:
-    """``(H, W, 3)`` uint8 RGB; ``InputError`` naming the file if OpenCV cannot decode it."""
-    image = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if image is None:
-        raise InputError(f"{path}: cannot read as an image")
-    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+    """``(H, W, 3)`` uint8 RGB (grey expanded, 16-bit reduced to 8 bits); ``InputError`` naming
+    the file if it cannot be decoded or is cut short (:func:`jaxcal.data.images.read_image`)."""
+    from jaxcal.data.images import read_image as decode
+
+    try:
+        return decode(path)
+    except ValueError as error:
+        raise InputError(str(error)) from None
 
 
-def open_video(path: Path) -> cv2.VideoCapture:
+def open_video(path: Path):
+    """An open ``cv2.VideoCapture`` of ``path``; ``InputError`` naming it otherwise."""
+    import cv2
+
     capture = cv2.VideoCapture(str(path))
     if not capture.isOpened():
         capture.release()
@@ -141,6 +146,8 @@ def open_video(path: Path) -> cv2.VideoCapture:
 
 def video_frames(path: Path, *, every: int = 1, max_frames: int | None = None):
     """``(index, image RGB)`` of every ``every``-th frame, at most ``max_frames`` of them."""
+    import cv2
+
     capture = open_video(path)
     try:
         index = taken = 0
@@ -154,14 +161,33 @@ def video_frames(path: Path, *, every: int = 1, max_frames: int | None = None):
                 taken += 1
                 yield index, cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
             index += 1
+        reported = int(capture.get(cv2.CAP_PROP_FRAME_COUNT))
     finally:
         capture.release()
     if taken == 0:
-        raise InputError(f"{path}: video holds no frames")
+        raise InputError(f"{path}: video holds no frames (empty, truncated or corrupt)")
+    if max_frames is None or taken < max_frames:
+        check_video_length(path, index, reported)
+
+
+# Containers estimate their frame count from the duration; a few frames short is not a cut.
+VIDEO_COUNT_SLACK = 0.02
+
+
+def check_video_length(path: Path, decoded: int, reported: int) -> None:
+    """``InputError`` if a video read to its end decoded clearly fewer frames than its container
+    says it holds: the file was cut short (OpenCV stops at the cut without an error)."""
+    if reported > 0 and decoded < reported * (1.0 - VIDEO_COUNT_SLACK) - 1:
+        raise InputError(
+            f"{path}: video ends after {decoded} of the {reported} frames its container lists "
+            "(truncated or corrupt)"
+        )
 
 
 def video_info(path: Path) -> tuple[int, float]:
     """``(frame count, frames per second)`` as the container reports them (0 if unknown)."""
+    import cv2
+
     capture = open_video(path)
     try:
         return int(capture.get(cv2.CAP_PROP_FRAME_COUNT)), float(capture.get(cv2.CAP_PROP_FPS))
@@ -198,7 +224,16 @@ def _fused_record(image: np.ndarray, record: dict) -> dict:
         image.shape[:2], f=fusion["f"], cx=record["cx"], cy=record["cy"], lam=fusion["lam"]
     )
     kept = ("network_f", "vanishing_f", "network_lam", "lines_lam", "n_curves", "weight")
-    return {**record, **fused, "fusion": {key: fusion[key] for key in kept}}
+    result = {**record, **fused, "fusion": {key: fusion[key] for key in kept}}
+    return with_warnings(result)
+
+
+def with_warnings(record: dict) -> dict:
+    """``record`` with ``warnings`` (:func:`jaxcal.fusion.evidence_warnings`) where it has any."""
+    from jaxcal.fusion import evidence_warnings
+
+    warnings = evidence_warnings(record)
+    return {**record, "warnings": warnings} if warnings else record
 
 
 def _network_records(
@@ -392,6 +427,7 @@ def write_undistorted(frames, cameras_of, directory: Path, *, alpha, checkpoint,
     skip the frame."""
     import jax
 
+    from jaxcal.data.images import write_png
     from jaxcal.export import calibration_document, camera_record, write_json
     from jaxcal.warp import undistort_image
 
@@ -411,8 +447,7 @@ def write_undistorted(frames, cameras_of, directory: Path, *, alpha, checkpoint,
             image, _ = new_K(frame.image, camera, new_camera)
         pixels = np.clip(np.round(np.asarray(image) * 255.0), 0, 255).astype(np.uint8)
         name = _undistorted_name(frame, taken)
-        if not cv2.imwrite(str(directory / name), cv2.cvtColor(pixels, cv2.COLOR_RGB2BGR)):
-            raise ValueError(f"{directory / name}: cannot write")
+        write_png(directory / name, pixels)  # atomic: a killed run leaves no half image
         records.append({"path": name, **camera_record(hw, new_camera, source=frame.name)})
         progress()
     document = calibration_document(records, checkpoint=checkpoint, method="undistorted")
@@ -514,7 +549,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--skip-errors", action="store_true", help="skip unreadable inputs and count them"
     )
-    parser.add_argument("--quiet", action="store_true", help="no progress bar or listing")
+    parser.add_argument(
+        "--all-frames",
+        action="store_true",
+        help="a sequence: every frame through the network (default: only the --sequence-frames "
+        "its result is taken over)",
+    )
+    parser.add_argument("--quiet", action="store_true", help="the result alone, no progress bar")
     return parser
 
 
@@ -612,8 +653,8 @@ def _export_cameras(records: list[dict], aggregate: dict | None):
         ) from None
 
 
-def _calibrate_all(args, sources, predictor, errors, progress) -> list[dict]:
-    """The JSON record of every readable input frame, in order."""
+def _calibrate_all(args, sources, predictor, errors, progress, *, limit=None) -> list[dict]:
+    """The JSON record of every readable input frame, in order (the first ``limit`` only)."""
     frames = iter_frames(sources, every=args.every, max_frames=args.max_frames, on_error=errors)
     if predictor is not None:
         estimates = _network_records(
@@ -629,6 +670,9 @@ def _calibrate_all(args, sources, predictor, errors, progress) -> list[dict]:
     for record in estimates:
         records.append(record)
         progress()
+        if limit is not None and len(records) >= limit:
+            estimates.close()  # the frames after these are never decoded
+            break
     if not records:
         raise ValueError("no input could be calibrated" + _skipped_note(errors))
     return records
@@ -710,8 +754,7 @@ def _print_summary(console, records: list[dict], aggregate: dict | None) -> None
     if len(records) > _LISTED_FRAMES:
         console.print(f"... {len(records) - _LISTED_FRAMES} more (see --json)")
     if aggregate is not None:
-        how = f"{aggregate['method']} of {aggregate['n']} frames"
-        console.print(f"sequence ({how}): {_describe(aggregate)}")
+        console.print(f"sequence ({aggregate_sources(aggregate)}): {_describe(aggregate)}")
         alternative = {**aggregate["alternative"], "width": aggregate["width"]}
         console.print(f"  {alternative['method']}: {_describe(alternative)}")
         spread = ", ".join(f"{k} {v['mad']:.3g}" for k, v in aggregate["spread"].items())
@@ -725,6 +768,27 @@ def _print_summary(console, records: list[dict], aggregate: dict | None) -> None
             )
         if "lines_failed" in aggregate:
             console.print(f"  lam and c per frame: no plumb-line fit ({aggregate['lines_failed']})")
+
+
+def aggregate_sources(aggregate: dict) -> str:
+    """What each number of a sequence's aggregate comes from, in words."""
+    how = f"{aggregate['method']} of {aggregate['n']} frames"
+    if "distortion" not in aggregate:
+        return f"each the per-frame {how}"
+    fit = aggregate["distortion"]
+    return (
+        f"f the per-frame {how}; lam, cx, cy one plumb-line fit to {fit['n_curves']} curves "
+        f"pooled over {fit['n_frames']} frames"
+    )
+
+
+def _print_result(console, records: list[dict], aggregate: dict | None) -> None:
+    """The result alone (``--quiet``): the sequence's line, else one line per image."""
+    if aggregate is not None:
+        console.print(_describe(aggregate))
+        return
+    for record in records:
+        console.print(f"{record['path']}: {_describe(record)}")
 
 
 def focal_edge_note(records: list[dict], aggregate: dict | None, focal_range) -> str | None:
@@ -770,9 +834,11 @@ def _undistort_all(args, sources, records, aggregate, checkpoint, progress) -> i
     fixed = record_camera(aggregate) if aggregate is not None else None
 
     def cameras_of(frame):
+        if fixed is not None:  # a sequence: every frame, calibrated or not, takes its camera
+            return fixed
         if frame.name not in by_name:  # skipped in the first pass
             return None
-        return fixed or record_camera(by_name[frame.name])
+        return record_camera(by_name[frame.name])
 
     frames = iter_frames(
         sources, every=args.every, max_frames=args.max_frames, on_error=_Errors(skip=True)
@@ -792,11 +858,14 @@ def run(args) -> int:
 
     from jaxcal.export import calibration_document, dumps_document, export_format
     from jaxcal.inference import aggregate_records
+    from jaxcal.validation import write_text_atomic
 
     text_console = Console(stderr=args.json == "-", highlight=False, soft_wrap=True)
     status_console = Console(stderr=True, highlight=False, soft_wrap=True)
     if args.export:
         export_format(args.export, args.format)  # an unknown format fails before the work
+    for line in check_outputs(args):
+        status_console.print(line)
     sources = expand_inputs(args.inputs)
     errors = _Errors(args.skip_errors)
     enable_compilation_cache()
@@ -809,11 +878,17 @@ def run(args) -> int:
     mirror_averaged = predictor.mirror if predictor is not None else None
     total = _expected_frames(sources, args.every, args.max_frames)
     show_progress = not args.quiet and total > 1
+    sequence = args.sequence or any(s.kind == "video" for s in sources)
+    # A sequence's result is set by its first frames: only those go through the network.
+    limit = args.sequence_frames if sequence and not args.all_frames else None
+    calibrated = total if limit is None else min(total, limit)
     with _progress(status_console, show_progress) as bar:
-        task = bar.add_task("calibrating", total=total or None)
-        records = _calibrate_all(args, sources, predictor, errors, lambda: bar.advance(task))
+        task = bar.add_task("calibrating", total=calibrated or None)
+        records = _calibrate_all(
+            args, sources, predictor, errors, lambda: bar.advance(task), limit=limit
+        )
     aggregate = None
-    if args.sequence or any(s.kind == "video" for s in sources):
+    if sequence:
         aggregate = aggregate_records(records, first=args.sequence_frames, method=args.aggregate)
         if _pools_lines(args):
             aggregate = _lines_aggregate(args, sources, records, aggregate)
@@ -823,17 +898,20 @@ def run(args) -> int:
         records, checkpoint=checkpoint, method=args.method, mirror_averaged=mirror_averaged,
         aggregate=aggregate, skipped=errors.skipped,
     )  # fmt: skip
+    # The result is on the terminal before any file is written: a failed write loses no work.
+    if args.quiet:
+        _print_result(text_console, records, aggregate)
+    else:
+        _print_summary(text_console, records, aggregate)
     if args.json == "-":
         sys.stdout.write(dumps_document(document))
     elif args.json:
-        Path(args.json).write_text(dumps_document(document))
-    if not args.quiet:
-        _print_summary(text_console, records, aggregate)
+        write_text_atomic(args.json, dumps_document(document))
     if args.export:
         _export(args, sources, records, aggregate, text_console)
     if args.undistort:
         with _progress(status_console, show_progress) as bar:
-            task = bar.add_task("undistorting", total=len(records))
+            task = bar.add_task("undistorting", total=total if aggregate else len(records))
             written = _undistort_all(
                 args, sources, records, aggregate, checkpoint, lambda: bar.advance(task)
             )
@@ -845,11 +923,41 @@ def run(args) -> int:
     )
     if note:
         status_console.print(note)
+    for line in warning_lines(records, aggregate):
+        status_console.print(line)
     if errors.skipped:
         status_console.print(
             f"skipped {len(errors.skipped)} unreadable input(s){_skipped_note(errors)}"
         )
     return 0
+
+
+def check_outputs(args) -> list[str]:
+    """Check every output path before the work (:mod:`jaxcal.validation`): each file's folder
+    exists or is created, is writable, and the name is not a folder; ``--undistort`` is a folder
+    or can be made one. Returns a line for each folder created; ``ValueError`` naming the
+    option and path otherwise."""
+    from jaxcal.validation import check_output_dir, check_output_file
+
+    created = []
+    if args.json and args.json != "-":
+        created.append(check_output_file(args.json, "--json"))
+    if args.export:
+        created.append(check_output_file(args.export, "--export"))
+    if args.undistort:
+        created.append(check_output_dir(args.undistort, "--undistort"))
+    return [line for line in created if line]
+
+
+def warning_lines(records: list[dict], aggregate: dict | None) -> list[str]:
+    """One line per image whose record carries ``warnings`` (at most :data:`_LISTED_FRAMES`,
+    then a count); for a sequence, only the frames its aggregate was taken over."""
+    used = records[: aggregate["n"]] if aggregate is not None else records
+    warned = [r for r in used if r.get("warnings")]
+    lines = [f"warning: {r['path']}: {'; '.join(r['warnings'])}" for r in warned[:_LISTED_FRAMES]]
+    if len(warned) > _LISTED_FRAMES:
+        lines.append(f"warning: {len(warned) - _LISTED_FRAMES} more frames warned (see --json)")
+    return lines
 
 
 def _skipped_note(errors: _Errors) -> str:
@@ -879,6 +987,10 @@ def main(argv: list[str] | None = None) -> int:
     except ValueError as error:
         message = str(error).strip().splitlines()
         print(f"{parser.prog}: error: {message[0] if message else error}", file=sys.stderr)
+        return 1
+    except OSError as error:  # a file system failure outside the checked writes
+        where = f"{error.filename}: " if error.filename else ""
+        print(f"{parser.prog}: error: {where}{error.strerror or error}", file=sys.stderr)
         return 1
 
 

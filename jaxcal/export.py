@@ -35,10 +35,14 @@ import json
 import math
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
-from jaxcal.camera import Camera
+from jaxcal.validation import write_text_atomic
+
+if TYPE_CHECKING:  # jax loads only when a camera is built: `--help` stays fast
+    from jaxcal.camera import Camera
 
 SCHEMA_VERSION = 1
 EXPORT_FORMATS = ("opencv", "orbslam2", "orbslam3", "colmap")
@@ -83,6 +87,8 @@ _IMAGE = {
                 "weight": {"type": "number", "minimum": 0, "maximum": 1},
             },
         },
+        # Where the evidence disagrees or is thin (jaxcal.fusion.evidence_warnings).
+        "warnings": {"type": "array", "items": {"type": "string"}},
     },
 }
 _ESTIMATE = {
@@ -240,6 +246,8 @@ def pixel_K(hw: tuple[int, int], f, cx, cy) -> list[list[float]] | None:
     """The pixel intrinsic matrix as nested lists (``None`` when ``f`` is unknown)."""
     if f is None:
         return None
+    from jaxcal.camera import Camera
+
     f_px, cx_px, cy_px = Camera(float(f), float(cx), float(cy), 0.0).pixel_params(hw)
     return [[f_px, 0.0, cx_px], [0.0, f_px, cy_px], [0.0, 0.0, 1.0]]
 
@@ -278,6 +286,8 @@ def camera_from_record(record: dict, *, source: str = "calibration") -> tuple[Ca
     for key in ("f", "lam"):
         if record.get(key) is None:
             raise ValueError(f"{source}: {key} is unknown (null), so there is no full camera")
+    from jaxcal.camera import Camera
+
     camera = Camera(*(float(record[key]) for key in ("f", "cx", "cy", "lam")))
     return camera, (int(record["height"]), int(record["width"]))
 
@@ -311,8 +321,8 @@ def dumps_document(document: dict) -> str:
 
 
 def write_json(path: str | os.PathLike, document: dict) -> None:
-    """Write a calibration document to ``path`` (validated first)."""
-    Path(path).write_text(dumps_document(document))
+    """Write a calibration document to ``path`` (validated first; atomically)."""
+    write_text_atomic(path, dumps_document(document))
 
 
 def read_json(path: str | os.PathLike) -> dict:
@@ -363,7 +373,7 @@ def write_opencv_yaml(path, camera: Camera, hw: tuple[int, int], *, grid: int = 
         + f"division_lambda: {_yaml_number(camera.lam)}\n"
         + f"fit_max_error_px: {_yaml_number(max_error_px)}\n"
     )
-    Path(path).write_text(text)
+    write_text_atomic(path, text)
     return max_error_px
 
 
@@ -423,7 +433,7 @@ def write_orbslam_yaml(
         f"Camera.fps: {fps_text}",
         f"Camera.RGB: {int(rgb)}",
     ]
-    Path(path).write_text("\n".join(lines) + "\n" + _ORB_SETTINGS)
+    write_text_atomic(path, "\n".join(lines) + "\n" + _ORB_SETTINGS)
     return max_error_px
 
 
@@ -465,7 +475,7 @@ def export_calibration(
     if not cameras:
         raise ValueError(f"{path}: no camera to export")
     if fmt == "colmap":
-        Path(path).write_text(colmap_cameras_text(cameras))
+        write_text_atomic(path, colmap_cameras_text(cameras))
         return 0.0
     if len(cameras) != 1:
         raise ValueError(

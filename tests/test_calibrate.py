@@ -336,7 +336,7 @@ def test_unreadable_file_fails_or_is_skipped_and_counted(tmp_path, capsys, check
     (folder / "0_broken.png").write_bytes(b"\x89PNG not really")
     _write_png(folder / "1_good.png", _smooth_image(HW, 3))
     code, _, err = _run(capsys, folder, "--checkpoint", checkpoint)
-    _one_line_error(code, err, "0_broken.png: cannot read as an image")
+    _one_line_error(code, err, "0_broken.png: not a decodable image")
     code, out, err = _run(
         capsys, folder, "--checkpoint", checkpoint, "--skip-errors", "--json", "-"
     )
@@ -344,8 +344,8 @@ def test_unreadable_file_fails_or_is_skipped_and_counted(tmp_path, capsys, check
     document = export.validate_document(json.loads(out))
     assert [r["path"] for r in document["images"]] == [str(folder / "1_good.png")]
     assert document["skipped"] == [
-        {"path": str(folder / "0_broken.png"), "error": f"{folder / '0_broken.png'}: cannot "
-         "read as an image"}
+        {"path": str(folder / "0_broken.png"), "error": f"{folder / '0_broken.png'}: not a "
+         "decodable image (empty, truncated or corrupt)"}
     ]  # fmt: skip
     assert "skipped 1" in err
 
@@ -474,3 +474,21 @@ def test_an_ensemble_file_calibrates_as_the_average_of_its_members(tmp_path, cap
     for key in ("cx", "cy", "lam"):
         mean = 0.5 * (readings["one"][key] + readings["two"][key])
         assert readings["pair"][key] == pytest.approx(mean, rel=1e-5, abs=1e-7)
+
+
+def test_a_video_sends_only_its_aggregated_frames_through_the_network(tmp_path, capsys, checkpoint):
+    frames = [_smooth_image(HW, seed) for seed in range(6)]
+    video = _write_video(tmp_path / "drive.avi", frames)
+    common = [video, "--checkpoint", checkpoint, "--method", "network", "--sequence-frames", "3"]
+    code, out, err = _run(capsys, *common, "--json", "-")
+    assert code == 0, err
+    assert len(json.loads(out)["images"]) == 3
+    code, out, err = _run(capsys, *common, "--json", "-", "--all-frames")
+    assert code == 0, err
+    assert len(json.loads(out)["images"]) == 6
+    code, out, err = _run(capsys, *common)
+    assert "(each the per-frame median of 3 frames)" in out
+    code, out, err = _run(capsys, *common, "--quiet")
+    assert code == 0 and out.startswith("f=") and len(out.strip().splitlines()) == 1, out
+    code, out, err = _run(capsys, *common, "--undistort", tmp_path / "und")
+    assert "wrote 6 undistorted images" in out
