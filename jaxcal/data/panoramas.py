@@ -240,7 +240,7 @@ class PanoramaSource:
         self.pitch_deg, self.roll_deg = tuple(pitch_deg), tuple(roll_deg)
         self.seed, self.supersample = int(seed), int(supersample)
         self.K = centred_intrinsics(self.size, focal)
-        self._loaded: tuple[int, np.ndarray] | None = None
+        self._decoded: dict[int, np.ndarray] = {}
 
     def __len__(self) -> int:
         return int(self.starts[-1])
@@ -253,10 +253,11 @@ class PanoramaSource:
         return yaw, pitch, roll
 
     def _panorama(self, index: int) -> np.ndarray:
-        # Records of one panorama are consecutive: keep the last one decoded.
-        if self._loaded is None or self._loaded[0] != index:
-            self._loaded = (index, read_panorama(self.paths[index]))
-        return self._loaded[1]
+        # Each panorama is decoded once (shuffled records visit them in any order); at the
+        # working size the whole pool stays in memory (6 MB a panorama).
+        if index not in self._decoded:
+            self._decoded[index] = read_panorama(self.paths[index])
+        return self._decoded[index]
 
     def __getitem__(self, key: int) -> dict:
         from jaxcal.camera import Camera
