@@ -217,14 +217,21 @@ def _fused_record(image: np.ndarray, record: dict) -> dict:
     (:func:`jaxcal.fusion.fuse_with_lines`: ``lam`` always, ``f`` where the vanishing points
     are trusted; ``K`` is rebuilt from the fused camera)."""
     from jaxcal.export import calibration_record
-    from jaxcal.fusion import fuse_with_lines
+    from jaxcal.fusion import fuse_with_lines, fused_std, network_log_spread
 
-    fusion = fuse_with_lines(image, *(record[name] for name in ("f", "cx", "cy", "lam")))
+    lam_std = (record.get("std") or {}).get("lam")
+    spread = network_log_spread(record["lam"], None if lam_std is None else lam_std / SQRT2)
+    fusion = fuse_with_lines(
+        image, *(record[name] for name in ("f", "cx", "cy", "lam")), network_spread=spread
+    )
     fused = calibration_record(
         image.shape[:2], f=fusion["f"], cx=record["cx"], cy=record["cy"], lam=fusion["lam"]
     )
     kept = ("network_f", "vanishing_f", "network_lam", "lines_lam", "n_curves", "weight")
     result = {**record, **fused, "fusion": {key: fusion[key] for key in kept}}
+    std = fused_std(record, fusion, spread)
+    if std is not None:
+        result["std"] = std
     return with_warnings(result)
 
 
@@ -233,6 +240,27 @@ def with_warnings(record: dict) -> dict:
     from jaxcal.fusion import evidence_warnings
 
     warnings = evidence_warnings(record)
+    return {**record, "warnings": warnings} if warnings else record
+
+
+# A Laplace error of scale b has the standard deviation sqrt(2) b.
+SQRT2 = 2.0**0.5
+
+
+def estimate_batch(predictor, images: list[np.ndarray]):
+    """``(cameras, spreads)`` of a batch: the predictor's Laplace scales where it has spread
+    heads (:meth:`jaxcal.inference.Predictor.estimate`), else ``None``."""
+    batch = np.stack(images)
+    if getattr(predictor, "has_spread", False):
+        return predictor.estimate(batch)
+    return predictor(batch), None
+
+
+def with_spread_warnings(record: dict) -> dict:
+    """A network ``record`` with ``warnings`` where its own spreads call it unreliable."""
+    from jaxcal.fusion import spread_warnings
+
+    warnings = spread_warnings(record)
     return {**record, "warnings": warnings} if warnings else record
 
 
@@ -255,12 +283,17 @@ def _network_records(
         for size in sizes:
             group = batch[start : start + size]
             start += size
-            cameras = predictor(np.stack([frame.image for frame in group]))
+            cameras, spreads = estimate_batch(predictor, [frame.image for frame in group])
             fields = [np.asarray(getattr(cameras, n)) for n in ("f", "cx", "cy", "lam")]
             for i, frame in enumerate(group):
                 camera = type(cameras)(*(values[i] for values in fields))
                 record = {"path": frame.name, **camera_record(frame.image.shape[:2], camera)}
-                yield _fused_record(frame.image, record) if fuse else record
+                if spreads is not None:
+                    record["std"] = {
+                        n: SQRT2 * float(np.asarray(getattr(spreads, n))[i])
+                        for n in ("f", "cx", "cy", "lam")
+                    }
+                yield _fused_record(frame.image, record) if fuse else with_spread_warnings(record)
 
     for frame in frames:
         try:
@@ -630,10 +663,15 @@ def _describe(record: dict) -> str:
     def value(key, fmt):
         return "unknown" if record.get(key) is None else format(record[key], fmt)
 
+    std = record.get("std") or {}
+
+    def pm(key):
+        return "" if std.get(key) is None or record.get(key) is None else f"+-{std[key]:.3f}"
+
     f_px = "" if record.get("f") is None else f" ({record['f'] * record['width']:.1f} px)"
     text = (
-        f"f={value('f', '.4f')}{f_px} cx={value('cx', '.4f')} cy={value('cy', '.4f')} "
-        f"lam={value('lam', '.4f')}"
+        f"f={value('f', '.4f')}{pm('f')}{f_px} cx={value('cx', '.4f')}{pm('cx')} "
+        f"cy={value('cy', '.4f')}{pm('cy')} lam={value('lam', '.4f')}{pm('lam')}"
     )
     if record.get("k_diag") is not None and record.get("lam") is None:
         text += f" k_diag={record['k_diag']:.4f} (per half-diagonal; pass --focal for lam)"

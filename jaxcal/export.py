@@ -66,6 +66,14 @@ _INTRINSICS = {
     "lam": _NUMBER_OR_NULL,
     "K": {"anyOf": [_MATRIX3, {"type": "null"}]},
 }
+# Per-parameter standard deviations of an estimate where known (a network with spread heads,
+# jaxcal.inference.Predictor.estimate), in the normalized convention; null where unknown.
+_STD = {
+    "type": "object",
+    "properties": {
+        name: {"type": ["number", "null"], "minimum": 0} for name in ("f", "cx", "cy", "lam")
+    },
+}
 _IMAGE = {
     "type": "object",
     "required": ["path", "width", "height", "f", "cx", "cy", "lam", "K"],
@@ -87,6 +95,7 @@ _IMAGE = {
                 "weight": {"type": "number", "minimum": 0, "maximum": 1},
             },
         },
+        "std": _STD,
         # Where the evidence disagrees or is thin (jaxcal.fusion.evidence_warnings).
         "warnings": {"type": "array", "items": {"type": "string"}},
     },
@@ -106,6 +115,9 @@ _AGGREGATE = {
         "height": _SIZE,
         **_INTRINSICS,
         "spread": {"type": "object"},
+        "std": _STD,
+        # The per-frame median weighs frames by their own spreads (a network with spread heads).
+        "weighted_by": {"type": "string"},
         "alternative": _ESTIMATE,
         # The default pooled plumb-line fit could not read the frames: why (the aggregate is
         # then the per-frame one).

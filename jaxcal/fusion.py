@@ -58,6 +58,8 @@ LINES_LOG_SPREAD = (
 # no pair within them was found on 1500 street views (experiments/calibration/README.md,
 # "The focal length from vanishing points").
 VANISHING_ANGLES_DEG = (55.0, 85.0)
+# An estimate's f is called unreliable when its 90 % interval is wider than this, relative.
+RELIABLE_F_INTERVAL = 0.25
 # ... and the weaker point's lines at least this long, in image half-diagonals.
 VANISHING_MIN_SUPPORT = 2.0
 
@@ -185,6 +187,46 @@ CHECKING_CURVES = 12
 STRONG_LAM = 0.5
 
 
+def ninety_percent_half_width(std: float) -> float:
+    """Half-width of the central 90 % interval of a Laplace error of standard deviation
+    ``std`` (scale ``std / sqrt 2``)."""
+    return std / math.sqrt(2.0) * math.log(10.0)
+
+
+def spread_warnings(record: dict, limit: float = RELIABLE_F_INTERVAL) -> list[str]:
+    """One-line warnings where a record's own standard deviations (``std``, a network with
+    spread heads) say its ``f`` is unreliable: a 90 % interval wider than ``limit`` of ``f``."""
+    std, f = record.get("std") or {}, record.get("f")
+    if std.get("f") is None or f is None:
+        return []
+    half = ninety_percent_half_width(std["f"]) / f
+    if half <= limit:
+        return []
+    return [
+        f"f {f:.3f} is uncertain: its 90 % interval is +-{100 * half:.0f} % (the network's own "
+        "spread); a view with straight lines at a slant, a video (--sequence) or a known focal "
+        "length will fix it better"
+    ]
+
+
+def fused_std(record: dict, fusion: dict, network_spread: float) -> dict | None:
+    """The fused record's standard deviations from the network's (``record["std"]``): ``f``
+    unknown where vanishing points replaced it; ``lam`` from the inverse-variance mix of the
+    network's and the lines' log spreads, back in ``lam``'s units."""
+    std = record.get("std")
+    if std is None:
+        return None
+    fused = dict(std)
+    if fusion["vanishing_f"] is not None:
+        fused["f"] = None
+    lam = fusion["lam"]
+    if fusion["weight"] > 0 and lam:
+        lines = lines_log_spread(fusion["n_curves"])
+        log_spread = network_spread * lines / math.hypot(network_spread, lines)
+        fused["lam"] = math.sqrt(2.0) * log_spread * abs(lam) / math.log(2.0)
+    return fused
+
+
 def evidence_warnings(record: dict, lam_range: tuple[float, float] = (-1.0, 0.0)) -> list[str]:
     """One-line warnings where a fused ``record`` (``calibrate``'s, with its ``fusion``) rests on
     evidence that disagrees or is thin; ``[]`` where it does not.
@@ -219,4 +261,4 @@ def evidence_warnings(record: dict, lam_range: tuple[float, float] = (-1.0, 0.0)
             f"lam {lam:+.3f} is a strong correction with only {n_curves} straight curves to "
             "check it: it rests on the network alone"
         )
-    return warnings
+    return warnings + spread_warnings(record)

@@ -395,6 +395,28 @@ _AGGREGATED = (*PARAMETER_NAMES, "k_diag")
 _ESTIMATORS = {"median": lambda v: float(np.median(v)), "huber": huber_location}
 
 
+def weighted_median(values: np.ndarray, weights: np.ndarray) -> float:
+    """The value at which the cumulative weight (values sorted) first reaches half the total;
+    where it lands exactly on half, the mean of that value and the next (so that equal weights
+    give ``np.median``)."""
+    order = np.argsort(values)
+    values, weights = np.asarray(values, np.float64)[order], np.asarray(weights)[order]
+    cumulative = np.cumsum(weights) / np.sum(weights)
+    below = int(np.searchsorted(cumulative, 0.5))
+    if np.isclose(cumulative[below], 0.5) and below + 1 < len(values):
+        return float(0.5 * (values[below] + values[below + 1]))
+    return float(values[below])
+
+
+def frame_weights(records: list[dict], name: str) -> np.ndarray | None:
+    """Inverse-variance weights ``1 / std^2`` of parameter ``name`` over ``records`` where every
+    one carries its standard deviation (a network with spread heads), else ``None``."""
+    stds = [(r.get("std") or {}).get(name) for r in records]
+    if any(v is None or not v > 0 for v in stds):
+        return None
+    return 1.0 / np.square(np.asarray(stds, np.float64))
+
+
 def aggregate_records(
     records: list[dict], *, first: int = SEQUENCE_FRAMES, method: str = "median"
 ) -> dict:
@@ -424,15 +446,30 @@ def aggregate_records(
         elif name != "k_diag":
             columns[name] = None
 
+    weights = {n: frame_weights(used, n) for n in PARAMETER_NAMES}
+
     def estimate(estimator_name):
-        estimator = _ESTIMATORS[estimator_name]
-        values = {n: None if v is None else estimator(v) for n, v in columns.items()}
+        def one(name, v):
+            if v is None:
+                return None
+            if estimator_name == "median" and weights.get(name) is not None:
+                return weighted_median(v, weights[name])
+            return _ESTIMATORS[estimator_name](v)
+
+        values = {n: one(n, v) for n, v in columns.items()}
         extra = {"k_diag": values.pop("k_diag")} if "k_diag" in values else {}
         return calibration_record(hw, **values, **extra)
 
     other = "huber" if method == "median" else "median"
     aggregate = {"method": method, "n": len(used), **estimate(method)}
     aggregate["spread"] = {n: spread(v) for n, v in columns.items() if v is not None}
+    if all(w is not None for w in weights.values()):
+        # The frames of one video share their camera and most of their scene, so their errors
+        # do not average out: the aggregate keeps a typical frame's standard deviation.
+        aggregate["weighted_by"] = "1 / std^2 of each frame (the network's own spreads)"
+        aggregate["std"] = {
+            n: float(np.median([r["std"][n] for r in used])) for n in PARAMETER_NAMES
+        }
     alternative = estimate(other)
     del alternative["width"], alternative["height"]
     aggregate["alternative"] = {"method": other, **alternative}

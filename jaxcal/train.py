@@ -1218,7 +1218,7 @@ def read_recipe(path) -> TrainConfig:
     except (OSError, json.JSONDecodeError) as error:
         raise ValueError(f"{path}: not a readable JSON recipe ({error})") from None
     if not isinstance(values, dict) or values.get("preset") not in PRESETS:
-        raise ValueError(f"{path}: a recipe needs \"preset\": one of {sorted(PRESETS)}")
+        raise ValueError(f'{path}: a recipe needs "preset": one of {sorted(PRESETS)}')
     base = PRESETS[values["preset"]].to_json_dict()
     if isinstance(values.get("augment"), dict):
         values["augment"] = {**base["augment"], **values["augment"]}

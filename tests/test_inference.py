@@ -325,3 +325,30 @@ def test_ensemble_members_must_share_an_aspect():
     narrow = inference.Predictor(model, {**config, "synthesis_ranges": [["f", [0.7, 1.5]]]}, "n")
     pair = inference.EnsemblePredictor([wide, narrow], "pair")
     assert pair.trained_focal_range == (0.7, min(wide.trained_focal_range[1], 1.5))
+
+
+def test_weighted_median_matches_numpy_for_equal_weights_and_follows_weights():
+    from jaxcal.inference import weighted_median
+
+    rng = np.random.default_rng(0)
+    for n in (1, 2, 5, 8):
+        values = rng.normal(size=n)
+        assert weighted_median(values, np.ones(n)) == pytest.approx(float(np.median(values)))
+    # A frame that is sure outweighs two that are not.
+    assert weighted_median(np.array([1.0, 2.0, 3.0]), np.array([10.0, 1.0, 1.0])) == 1.0
+
+
+def test_sequence_aggregate_weighs_frames_by_their_spreads():
+    from jaxcal.export import calibration_record
+    from jaxcal.inference import aggregate_records
+
+    def frame(f, std_f):
+        record = calibration_record((100, 300), f=f, cx=0.5, cy=0.5, lam=-0.2)
+        return {**record, "std": {"f": std_f, "cx": 0.01, "cy": 0.01, "lam": 0.05}}
+
+    records = [frame(0.9, 0.01), frame(1.4, 0.5), frame(1.5, 0.5)]
+    aggregate = aggregate_records(records)
+    assert aggregate["f"] == pytest.approx(0.9)  # the unweighted median would be 1.4
+    assert aggregate["std"]["f"] == pytest.approx(0.5) and "weighted_by" in aggregate
+    plain = aggregate_records([{k: v for k, v in r.items() if k != "std"} for r in records])
+    assert plain["f"] == pytest.approx(1.4) and "std" not in plain

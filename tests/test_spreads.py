@@ -107,3 +107,33 @@ def test_reliable_images_are_those_with_a_narrow_f_interval():
     assert (split["reliable"], split["rest"]) == (1, 1)
     assert split["reliable_f"] == pytest.approx(0.05 / 1.05)
     assert split["rest_f"] == pytest.approx(0.5 / 1.5)
+
+
+def test_calibrate_shows_and_writes_the_spreads_and_flags_a_wide_one(model_file, tmp_path, capsys):
+    import cv2
+
+    from jaxcal import calibrate, export
+
+    rng = np.random.default_rng(0)
+    coarse = rng.uniform(0, 255, (12, 36, 3)).astype(np.float32)
+    image = np.clip(cv2.resize(coarse, (360, 120), interpolation=cv2.INTER_CUBIC), 0, 255)
+    photo = tmp_path / "photo.png"
+    cv2.imwrite(str(photo), image.astype(np.uint8))
+    unsure = checkpoints.with_measurements(
+        model_file, tmp_path / "unsure.safetensors",
+        {"spread_temperature": {"f": 1000.0, "cx": 1.0, "cy": 1.0, "lam": 1.0}},
+    )  # fmt: skip
+    for checkpoint, wide in ((model_file, False), (unsure, True)):
+        out_json = tmp_path / f"{wide}.json"
+        code = calibrate.main(
+            [str(photo), "--checkpoint", str(checkpoint), "--method", "network",
+             "--json", str(out_json)]
+        )  # fmt: skip
+        out, err = capsys.readouterr()
+        assert code == 0, err
+        record = export.read_json(out_json)["images"][0]  # validates against the schema
+        assert set(record["std"]) == {"f", "cx", "cy", "lam"}
+        assert all(v > 0 for v in record["std"].values())
+        assert f"f={record['f']:.4f}+-{record['std']['f']:.3f}" in out
+        assert ("is uncertain" in err) == wide
+        assert ("warnings" in record) == wide

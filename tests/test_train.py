@@ -688,8 +688,9 @@ def test_recipe_is_its_preset_with_fields_replaced(tmp_path):
         "preset": "cpu", "spread": True, "real_sources": ["panoramas:~/pool"],
         "augment": {"p_jpeg": 0.25},
     }))  # fmt: skip
-    config = train.resolve_config(train.parse_args(["--recipe", str(recipe), "--lr", "3e-4"]),
-                                  tmp_path / "run")
+    config = train.resolve_config(
+        train.parse_args(["--recipe", str(recipe), "--lr", "3e-4"]), tmp_path / "run"
+    )
     assert config.spread and config.real_sources == ("panoramas:~/pool",)
     assert config.learning_rate == 3e-4 and config.width == 16
     assert config.augment.p_jpeg == 0.25 and config.augment.p_noise == 0.7
@@ -713,9 +714,20 @@ def test_real_sources_follow_the_rendered_views(tmp_path, monkeypatch):
     (scene / "calibration.json").write_text(json.dumps(
         {"version": 1, "images": [], "aggregate": {"f": 0.9, "cx": 0.5, "cy": 0.5, "lam": 0}}
     ))  # fmt: skip
-    argv = ["--preset", "cpu", "--scenes", "1000", "--source-records", "10", "--panorama-views",
-            "3", "--real-source", f"panoramas:{tmp_path / 'real' / 'panoramas'}",
-            "--real-source", f"photos:{tmp_path / 'real' / 'photos'}"]
+    argv = [
+        "--preset",
+        "cpu",
+        "--scenes",
+        "1000",
+        "--source-records",
+        "10",
+        "--panorama-views",
+        "3",
+        "--real-source",
+        f"panoramas:{tmp_path / 'real' / 'panoramas'}",
+        "--real-source",
+        f"photos:{tmp_path / 'real' / 'photos'}",
+    ]
     config = train.resolve_config(train.parse_args(argv), tmp_path / "run")
     source = train.make_data_source(config, "train")
     assert len(source) == 10 + 6 + 1 and train.num_train_sources(config, source) == 17

@@ -34,10 +34,9 @@ from pathlib import Path
 import numpy as np
 
 from jaxcal.camera import PARAMETER_NAMES
+from jaxcal.fusion import RELIABLE_F_INTERVAL as RELIABLE_F_SPREAD
 
 LEVELS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
-# An image's f counts as reliable when its 90 % interval is within +-25 % of f.
-RELIABLE_F_SPREAD = 0.25
 
 
 def estimates(predictor, images, *, batch: int = 8) -> tuple[np.ndarray, np.ndarray]:
