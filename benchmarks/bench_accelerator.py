@@ -169,6 +169,9 @@ def with_utilization(result: dict, peak: float | None) -> dict:
 
 
 def main(argv=None) -> int:
+    from jaxcal import allocator
+
+    allocator.tune()  # the heap the measurements assume (jaxcal.allocator)
     args = parse_args(argv)
     device = jax.devices()[0]
     print(f"device: {device.platform} {device.device_kind} x{jax.device_count()}; "

@@ -119,6 +119,9 @@ def time_train_step(rounds: int) -> dict:
 
 
 def main(argv=None) -> dict:
+    from jaxcal import allocator
+
+    allocator.tune()  # the heap the measurements assume (jaxcal.allocator)
     args = parse_args(argv)
     hw = tuple(args.hw)
     images = jax.random.uniform(jax.random.key(0), (args.batch, *hw, 3), jnp.float32)

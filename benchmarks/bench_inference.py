@@ -269,6 +269,9 @@ def check_same_network(predictor, torch_model, image: np.ndarray) -> float:
 
 
 def main(argv=None) -> None:
+    from jaxcal import allocator
+
+    allocator.tune()  # the heap the measurements assume (jaxcal.allocator)
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--batches", type=int, nargs="+", default=[1, 16])

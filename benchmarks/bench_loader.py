@@ -150,6 +150,9 @@ def step_rate(preset_name: str, steps: int) -> dict:
 
 
 def main(argv=None) -> int:
+    from jaxcal import allocator
+
+    allocator.tune()  # the heap the measurements assume (jaxcal.allocator)
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--images", type=int, default=24, help="distinct PNG frames to read")
     parser.add_argument("--batch", type=int, default=8, help="images per batch")

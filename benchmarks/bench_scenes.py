@@ -77,6 +77,9 @@ def bench(hw, antialias: str, frames: int, repeats: int, batch: int) -> dict:
 
 
 def main() -> None:
+    from jaxcal import allocator
+
+    allocator.tune()  # the heap the measurements assume (jaxcal.allocator)
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(
         "--size", type=int, nargs=2, default=list(rigs.KITTI_HW), metavar=("H", "W")

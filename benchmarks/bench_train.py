@@ -563,6 +563,9 @@ def bench_size(hw, batch, args, torch):
 
 
 def main():
+    from jaxcal import allocator
+
+    allocator.tune()  # the heap the measurements assume (jaxcal.allocator)
     args = ARGS or parse_args()
     torch = None
     if not args.skip_torch:

@@ -193,6 +193,9 @@ def measure(images, K_src, repeats):
 
 
 def main(argv=None):
+    from jaxcal import allocator
+
+    allocator.tune()  # the heap the measurements assume (jaxcal.allocator)
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--repeats", type=int, default=10)
     parser.add_argument("--batch", type=int, default=BATCH)

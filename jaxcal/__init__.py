@@ -1,17 +1,13 @@
 """jaxcal: single-image camera self-calibration in JAX/Flax.
 
 Public API (DESIGN.md). Names resolve lazily so that ``import jaxcal`` stays cheap and each
-submodule loads only when used.
+submodule loads only when used. Importing changes nothing in the process; a program that runs
+XLA on the CPU may call :func:`jaxcal.allocator.tune` first (the command lines do).
 """
 
 from __future__ import annotations
 
 import importlib
-
-from jaxcal import allocator
-
-# Before any jaxcal module loads jax: XLA's CPU buffers come from this heap (see allocator.py).
-allocator.tune()
 
 __version__ = "0.1.0"
 

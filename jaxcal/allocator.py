@@ -16,9 +16,11 @@ one page fault per 4 KiB, and the freed ones go back at once. On the 2-core x86 
 :func:`tune` therefore puts every thread on the main arena, raises the mmap threshold to the
 most ``mallopt`` takes (2 GiB; larger blocks still map) and keeps freed memory in the process
 instead of trimming it: the heap stays at its peak, which a training process reaches again at
-its next step anyway. ``import jaxcal`` calls it, before any jaxcal module loads jax; threads
-that already allocated keep the arena they had. It is glibc's and Linux's alone; elsewhere, or
-with ``JAXCAL_TUNE_MALLOC=0`` in the environment, nothing changes.
+its next step anyway. The command lines (``python -m jaxcal.*``) and the benchmarks call it
+before their first computation; a library user calls it the same way, explicitly (importing
+jaxcal changes nothing); threads that already allocated keep the arena they had. It is glibc's
+and Linux's alone; elsewhere, or with ``JAXCAL_TUNE_MALLOC=0`` in the environment, nothing
+changes.
 """
 
 from __future__ import annotations

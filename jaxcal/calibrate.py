@@ -1017,6 +1017,9 @@ def _video_fps(sources: list[Source], every: int) -> float | None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from jaxcal import allocator
+
+    allocator.tune()  # before the first computation: XLA's buffers (jaxcal.allocator)
     parser = build_parser()
     args = parser.parse_args(argv)
     _check_arguments(parser, args)

@@ -471,6 +471,9 @@ def main(argv=None) -> int:
     """``python -m jaxcal.checkpoints export SRC OUT.safetensors [--dtype D]``, or
     ``ensemble OUT.safetensors SRC SRC... [--dtype D]``, or
     ``average OUT.safetensors SRC SRC... [--weights W W...] [--dtype D]``."""
+    from jaxcal import allocator
+
+    allocator.tune()  # before the first computation: XLA's buffers (jaxcal.allocator)
     import argparse
     import sys
 

@@ -231,6 +231,9 @@ def run(out_dir: Path, variants: int, seed: int) -> dict:
 
 
 def main(argv=None) -> int:
+    from jaxcal import allocator
+
+    allocator.tune()  # before the first computation: XLA's buffers (jaxcal.allocator)
     parser = argparse.ArgumentParser(
         prog="python -m jaxcal.demo",
         description="Synthesize randomly distorted training images from the built-in image.",

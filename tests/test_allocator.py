@@ -12,8 +12,10 @@ from jaxcal import allocator
 # as XLA's workers do, touches every page, frees it, and counts the page faults of doing that
 # once more.
 _PROBE = """
-import ctypes, resource, threading
-import jaxcal
+import ctypes, resource, sys, threading
+import jaxcal.allocator
+if sys.argv[1] == "tune":
+    jaxcal.allocator.tune()
 libc = ctypes.CDLL(None)
 libc.malloc.restype = ctypes.c_void_p
 libc.malloc.argtypes = (ctypes.c_size_t,)
@@ -37,11 +39,12 @@ print(faults[0])
 _PAGES = (64 << 20) // os.sysconf("SC_PAGE_SIZE")
 
 
-def _faults_of_second_cycle(opt_out: str) -> int:
+def _faults_of_second_cycle(opt_out: str, tune: bool = True) -> int:
     env = {**os.environ, allocator.OPT_OUT_VARIABLE: opt_out}
     result = subprocess.run(
-        [sys.executable, "-c", _PROBE], env=env, capture_output=True, text=True, check=True
-    )
+        [sys.executable, "-c", _PROBE, "tune" if tune else "import"],
+        env=env, capture_output=True, text=True, check=True,
+    )  # fmt: skip
     return int(result.stdout.strip())
 
 
@@ -49,6 +52,8 @@ def _faults_of_second_cycle(opt_out: str) -> int:
 def test_tuned_heap_keeps_a_freed_large_block_and_default_heap_maps_it_again():
     assert _faults_of_second_cycle("1") < _PAGES // 100
     assert _faults_of_second_cycle("0") > _PAGES // 2
+    # Importing jaxcal alone leaves the heap as it was.
+    assert _faults_of_second_cycle("1", tune=False) > _PAGES // 2
 
 
 def test_opt_out_changes_nothing(monkeypatch):

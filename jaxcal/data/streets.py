@@ -242,6 +242,9 @@ class _Discard:
 
 def main(argv=None) -> int:
     """``python -m jaxcal.data.streets --cache DIR``: render a split's pool ahead of training."""
+    from jaxcal import allocator
+
+    allocator.tune()  # before the first computation: XLA's buffers (jaxcal.allocator)
     import argparse
 
     from jaxcal.scenes import VIEWPOINTS  # jax: only here, not in the loader's workers

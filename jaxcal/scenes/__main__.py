@@ -89,6 +89,9 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def main(argv=None) -> int:
+    from jaxcal import allocator
+
+    allocator.tune()  # before the first computation: XLA's buffers (jaxcal.allocator)
     args = _parser().parse_args(argv)
     try:
         if args.command == "sequence":
