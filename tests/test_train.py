@@ -395,6 +395,39 @@ def test_cli_bad_input_is_one_line(tmp_path, capsys):
     assert code == 2 and err.count("\n") == 0 and "multiple of variants" in err
 
 
+# `python -m jaxcal.train --help` as the command runs it, in a fresh interpreter.
+HELP_WITHOUT_JAX = textwrap.dedent(
+    """
+    import runpy, sys
+    sys.argv = ["jaxcal.train", "--help"]
+    try:
+        runpy.run_module("jaxcal.train", run_name="__main__")
+    except SystemExit as done:
+        assert done.code == 0, done.code
+    loaded = sorted(m for m in sys.modules if m.split(".")[0] in ("jax", "flax", "optax"))
+    assert not loaded, loaded
+    """
+)
+
+
+def test_help_and_argument_parsing_import_no_jax():
+    done = subprocess.run(
+        [sys.executable, "-c", HELP_WITHOUT_JAX], env=_subprocess_env(), capture_output=True,
+        text=True, timeout=60,
+    )  # fmt: skip
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "--preset {cpu,paper,smoke}" in done.stdout
+
+
+def test_parser_choices_are_the_library_names():
+    from jaxcal import configs, models, synth, train_cli
+
+    assert sorted(train_cli.PRESET_NAMES) == sorted(configs.PRESETS)
+    assert train_cli.DISTORTION_TARGETS == models.DISTORTION_TARGETS
+    assert train_cli.CAMERA_DRAWS == synth.CAMERA_DRAWS
+    assert sorted(train_cli.MODELS) == sorted(models.MODELS)
+
+
 def test_lam_image_loss_supervises_lam_over_f_squared():
     config = dataclasses.replace(CONFIG, distortion_target="lam_image")
     labels = {"cx": np.array([0.5]), "cy": np.array([0.5]), "f": np.array([1.2]),
