@@ -396,7 +396,7 @@ def test_corrupt_frame_raises_or_is_skipped(tree):
     )
     frame.write_bytes(frame.read_bytes()[:100])  # truncated
     source = kitti.KittiSource(tree, split="val")
-    with pytest.raises(ValueError, match="0000000001.png: not a decodable image"):
+    with pytest.raises(ValueError, match="0000000001.png: truncated PNG"):
         source[1]
     skipping = kitti.KittiSource(tree, split="val", on_error="skip")
     with pytest.warns(UserWarning, match="1 unreadable so far"):
