@@ -56,3 +56,85 @@ def test_load_predictor_without_arguments_calibrates_the_example():
     assert 0.3 < values["f"] < 3.0
     assert 0.3 < values["cx"] < 0.7 and 0.3 < values["cy"] < 0.7
     assert -1.5 < values["lam"] <= 0.5
+
+
+# ---- accuracy on a fixed synthetic set -----------------------------------------------------
+
+# Median relative errors the shipped model must stay within on the set below (ACCURACY_SET),
+# 1.5x its medians measured on it (f 0.073, lam 0.295). A freshly initialised network of the
+# same architecture measured f 0.189, lam 0.295: on lam, drawn uniformly from [-1, 0], it is as
+# good in median relative error as the shipped model, so only the f bound separates them (the
+# lam bound catches a lam that gets worse). When the
+# shipped file changes, re-measure with `python tests/test_shipped_model.py` and set each bound
+# to 1.5x the shipped model's median, f's below the untrained network's.
+ACCURACY_BOUNDS = {"f": 0.11, "lam": 0.44}
+# The packaged pinhole view of test-split street 13 (jaxcal.scenes, KITTI's rig), warped to 16
+# cameras drawn from this key at the network's input size. It is rendered already: rendering new
+# views compiles the renderer for minutes on two cores. (The OpenCV-drawn street of jaxcal.demo
+# is no substitute: the shipped model reads f 0.7 on every warp of it.)
+ACCURACY_SET = {"key": 41, "variants": 16, "source_hw": (188, 620), "supersample": 3}
+RELATIVE_ERROR_FLOOR = 1e-3  # lam near 0 (jaxcal.train's validation uses the same floor)
+
+
+def accuracy_set(net_hw):
+    """``(images (16, h, w, 3) float32, cameras)``: the fixed set at the input size ``net_hw``."""
+    from jaxcal.data.images import fit_to_size, read_image
+
+    image = read_image(EXAMPLE.with_name("example.png"))
+    image, K = fit_to_size(image, np.asarray(_example_K(), np.float32), ACCURACY_SET["source_hw"])
+    return jaxcal.synthesize(
+        jax.random.key(ACCURACY_SET["key"]), image[None], K[None], tuple(net_hw),
+        variants=ACCURACY_SET["variants"], supersample=ACCURACY_SET["supersample"],
+    )  # fmt: skip
+
+
+def _example_K():
+    meta = EXAMPLE.with_name("example.json")
+    if meta.exists():
+        return json.loads(meta.read_text())["K"]
+    from jaxcal.camera import Camera
+    from jaxcal.synth import KITTI_HW, kitti_intrinsics
+
+    return Camera.from_K(kitti_intrinsics(), KITTI_HW).K(KITTI_HW)
+
+
+def median_errors(predictor, images, cameras) -> dict:
+    """``{"f", "lam"}``: the median relative errors of ``predictor`` on ``images``."""
+    estimate = predictor(images)
+    errors = {}
+    for name in ACCURACY_BOUNDS:
+        truth = np.asarray(getattr(cameras, name))
+        relative = np.abs(np.asarray(getattr(estimate, name)) - truth)
+        errors[name] = float(np.median(relative / np.maximum(np.abs(truth), RELATIVE_ERROR_FLOOR)))
+    return errors
+
+
+def untrained_predictor(shipped):
+    """A freshly initialised network of the shipped one's architecture, as a predictor."""
+    from jaxcal.checkpoints import create_model_from_config
+
+    model = create_model_from_config(shipped.config)
+    model.eval()
+    return inference.Predictor(model, shipped.config, "untrained", mirror=shipped.mirror)
+
+
+def measure() -> dict:
+    """The medians of the shipped model and an untrained one on the fixed set."""
+    shipped = jaxcal.load_predictor()
+    images, cameras = accuracy_set(shipped.net_hw)
+    return {
+        "shipped": median_errors(shipped, images, cameras),
+        "untrained": median_errors(untrained_predictor(shipped), images, cameras),
+    }
+
+
+def test_shipped_model_is_accurate_and_an_untrained_one_is_not():
+    measured = measure()
+    for name, bound in ACCURACY_BOUNDS.items():
+        assert measured["shipped"][name] < bound, (name, measured)
+    # The bounds separate a trained network from chance: an untrained one fails f's.
+    assert measured["untrained"]["f"] >= ACCURACY_BOUNDS["f"], measured
+
+
+if __name__ == "__main__":
+    print(json.dumps(measure(), indent=1))
