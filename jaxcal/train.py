@@ -78,7 +78,7 @@ import optax
 from flax import nnx
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from jaxcal import checkpoints, compilation, models, resolution
+from jaxcal import allocator, checkpoints, compilation, models, resolution
 from jaxcal.augment import AugmentConfig, augment
 from jaxcal.configs import (
     PRESETS,
@@ -1085,6 +1085,7 @@ def read_recipe(path) -> TrainConfig:
 
 def main(argv=None) -> int:
     args = parse_args(argv)
+    allocator.tune()  # before the first computation: XLA's buffers (jaxcal.allocator)
     try:
         if args.distributed:
             jax.distributed.initialize(
