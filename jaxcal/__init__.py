@@ -29,6 +29,8 @@ _EXPORTS = {
     "synthesize": "jaxcal.synth",
     "load_predictor": "jaxcal.inference",
     "fuse_with_lines": "jaxcal.fusion",
+    "calibrate_video": "jaxcal.video.calibration",
+    "VideoCalibration": "jaxcal.video.calibration",
 }
 
 __all__ = sorted(_EXPORTS)

@@ -57,6 +57,7 @@ import cv2
 import numpy as np
 
 from jaxcal.export import EXPORT_FORMATS
+from jaxcal.video import cli as video_cli
 
 IMAGE_SUFFIXES = frozenset(
     {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm", ".pbm", ".jp2"}
@@ -515,6 +516,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--skip-errors", action="store_true", help="skip unreadable inputs and count them"
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bar or listing")
+    parser.add_argument(
+        "--refine",
+        action=argparse.BooleanOptionalAction,
+        default=None,
+        help="refine the sequence's camera by pycolmap's bundle adjustment where its motion "
+        "allows (jaxcal.video; default: on for 100 frames or more where pycolmap is installed)",
+    )
     return parser
 
 
@@ -819,6 +827,18 @@ def run(args) -> int:
             aggregate = _lines_aggregate(args, sources, records, aggregate)
     elif args.sequence_lines:
         raise ValueError("--sequence-lines needs a sequence: pass --sequence or a video")
+    refinement = None
+    if video_cli.refines(args.refine, len(records), aggregate is not None):
+        again = dict(every=args.every, max_frames=args.max_frames, on_error=_Errors(skip=True))
+        with _progress(status_console, not args.quiet) as bar:
+            aggregate, refinement = video_cli.refine_aggregate(
+                aggregate,
+                iter_frames(sources, **again),
+                records,
+                progress=video_cli.rich_progress(bar),
+            )
+        for warning in refinement.warnings:
+            status_console.print(f"warning: {warning}")
     document = calibration_document(
         records, checkpoint=checkpoint, method=args.method, mirror_averaged=mirror_averaged,
         aggregate=aggregate, skipped=errors.skipped,
@@ -829,8 +849,12 @@ def run(args) -> int:
         Path(args.json).write_text(dumps_document(document))
     if not args.quiet:
         _print_summary(text_console, records, aggregate)
+        if refinement is not None:
+            video_cli.print_refinement(text_console, refinement)
     if args.export:
         _export(args, sources, records, aggregate, text_console)
+        if refinement is not None:
+            video_cli.annotate_export(args.export, refinement)
     if args.undistort:
         with _progress(status_console, show_progress) as bar:
             task = bar.add_task("undistorting", total=len(records))
@@ -838,9 +862,10 @@ def run(args) -> int:
                 args, sources, records, aggregate, checkpoint, lambda: bar.advance(task)
             )
         text_console.print(f"wrote {written} undistorted images to {args.undistort}")
+    refined_f = refinement is not None and refinement.method == "bundle_adjusted"
     note = (
         None
-        if predictor is None
+        if predictor is None or refined_f  # the bundle adjustment's f is not the network's
         else focal_edge_note(records, aggregate, predictor.trained_focal_range)
     )
     if note:

@@ -59,12 +59,13 @@ def _texture(rng, windows: bool):
     return texture
 
 
-def _path(n_frames, extra=0, step=1.0):
-    """Camera centres 1.65 m above the road and headings: straight, a 60 degree right turn over
-    the middle half of ``n_frames``, straight (also for the ``extra`` frames after them)."""
+def _path(n_frames, extra=0, step=1.0, turn=np.pi / 3):
+    """Camera centres 1.65 m above the road and headings: straight, a ``turn`` (60 degree)
+    right turn over the middle half of ``n_frames``, straight (also for the ``extra`` frames
+    after them)."""
     t = np.arange(n_frames + extra) / max(n_frames - 1, 1)
     ramp = np.clip((t - 0.25) / 0.5, 0, 1)
-    heading = np.pi / 3 * (3 * ramp**2 - 2 * ramp**3)
+    heading = turn * (3 * ramp**2 - 2 * ramp**3)
     x = np.concatenate([[0.0], np.cumsum(step * np.sin(heading[1:]))])
     z = np.concatenate([[0.0], np.cumsum(step * np.cos(heading[1:]))])
     return np.stack([x, np.full(len(t), -1.65), z], 1), heading
@@ -85,12 +86,14 @@ def _buildings(rng, positions, heading):
 
 def render_stand_in(seed, n_frames, *, motion="drive", size, K, speed_mps=10.0):
     """``render_sequence``'s contract: ``images (N, H, W, 3) uint8``, ``K``, ``poses`` (N, 4, 4)
-    camera-to-world (x right, y down, z forward; world y down)."""
-    assert motion == "drive"
+    camera-to-world (x right, y down, z forward; world y down). ``motion``: ``drive`` (a turn
+    over the middle half) or ``forward`` (straight along the optical axis)."""
+    assert motion in ("drive", "forward")
     rng = np.random.default_rng(seed)
     facade, ground = _texture(rng, True), _texture(rng, False)
     # 10 Hz frames; the buildings continue past the last one.
-    positions, heading = _path(n_frames, extra=40, step=speed_mps / 10.0)
+    turn = np.pi / 3 if motion == "drive" else 0.0
+    positions, heading = _path(n_frames, extra=40, step=speed_mps / 10.0, turn=turn)
     lo, hi = _buildings(rng, positions, heading)
     positions, heading = positions[:n_frames], heading[:n_frames]
     offsets = rng.uniform(0, TEXTURE / PX_PER_M, len(lo))

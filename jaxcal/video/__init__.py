@@ -1,0 +1,23 @@
+"""A video's camera: the single-frame estimate refined by pycolmap's bundle adjustment where
+the video's motion lets it (:func:`calibrate_video`). Names resolve lazily: the command line
+imports :mod:`jaxcal.video.cli` without loading JAX or pycolmap."""
+
+from __future__ import annotations
+
+import importlib
+
+_EXPORTS = {
+    "VideoCalibration": "jaxcal.video.calibration",
+    "calibrate_video": "jaxcal.video.calibration",
+}
+
+__all__ = sorted(_EXPORTS)
+
+
+def __getattr__(name: str):
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'jaxcal.video' has no attribute {name!r}")
+    value = getattr(importlib.import_module(module), name)
+    globals()[name] = value
+    return value
