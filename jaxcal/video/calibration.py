@@ -40,9 +40,11 @@ MAX_FRAMES = 300
 CALIB_FRAMES = 100  # the paper's: the single-frame estimate is the median over these
 # Below this fraction of the frames registered the reconstruction broke: its camera is not used.
 MIN_REGISTERED_FRACTION = 0.5
-# A refined focal length further than this factor from the single-frame one is a drift, not a
-# refinement (the network's f is 2-25 % off on rendered drives).
-MAX_FOCAL_CHANGE = 1.6
+# A refined camera whose focal length the bundle adjustment's covariance leaves this uncertain
+# (relative standard deviation) is not fixed by the video; a turn in a rendered drive fixes it
+# to a few tenths of a per cent.
+MAX_FOCAL_REL_STD = 0.05
+LAM_RANGE = (-2.0, 1.0)  # beyond, the division model's refinement ran away
 VIDEO_SUFFIXES = frozenset({".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg"})
 IMAGE_SUFFIXES = frozenset({".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm"})
 
@@ -434,6 +436,10 @@ def _single_frame(
     )  # fmt: skip
 
 
+def _text(value) -> str:
+    return "unknown" if value is None else f"{value:.3g}"
+
+
 def _result(model, spec, initial: Camera, hw, used: int, provenance: dict) -> VideoCalibration:
     keep = "keeping the single-frame estimate"
     registered = 0 if model is None else int(model.num_reg_images())
@@ -465,20 +471,18 @@ def _result(model, spec, initial: Camera, hw, used: int, provenance: dict) -> Vi
             error=error,
             degeneracy=degeneracy,
         )
-    ratio = float(refined.f / initial.f)
-    if (
-        not (1 / MAX_FOCAL_CHANGE <= ratio <= MAX_FOCAL_CHANGE)
-        or not -1.5 <= float(refined.lam) <= 0.5
-    ):
+    error = colmap.reprojection_error_px(model)
+    std = _std(colmap.intrinsics_covariance(model, spec), hw, spec)
+    unfixed = std["f"] is not None and std["f"] > MAX_FOCAL_REL_STD * float(refined.f)
+    if unfixed or not LAM_RANGE[0] <= float(refined.lam) <= LAM_RANGE[1]:
         warning = (
-            f"the bundle adjustment drifted to f {float(refined.f):.3f}, lam "
-            f"{float(refined.lam):+.3f} from f {float(initial.f):.3f}; {keep}"
+            f"the bundle adjustment did not fix the camera (f {float(refined.f):.3f}, lam "
+            f"{float(refined.lam):+.3f}, f std {_text(std['f'])}); {keep}"
         )
+        provenance["drifted_camera"] = camera_fields(refined)
         return _single_frame(
             initial, hw, used, provenance, warning, registered=registered, degeneracy=degeneracy
         )
-    error = colmap.reprojection_error_px(model)
-    std = _std(colmap.intrinsics_covariance(model, spec), hw, spec)
     return VideoCalibration(
         refined, hw, "bundle_adjusted", initial, std, error, registered, used, degeneracy,
         (), provenance,
