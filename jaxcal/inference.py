@@ -417,10 +417,13 @@ def aggregate_records(
     if not records:
         raise ValueError("no frames to aggregate")
     used = records[: max(1, first)]
-    sizes = {(r["height"], r["width"]) for r in used}
-    if len(sizes) != 1:
-        raise ValueError(f"a sequence needs frames of one size, got {sorted(sizes)}")
-    (hw,) = sizes
+    hw = (used[0]["height"], used[0]["width"])
+    for record in used:
+        if (record["height"], record["width"]) != hw:
+            raise ValueError(
+                f"{record.get('path', 'a frame')}: {record['width']}x{record['height']} pixels, "
+                f"the first frame {hw[1]}x{hw[0]}: a sequence needs frames of one size"
+            )
     columns = {}
     for name in _AGGREGATED:
         values = [r.get(name) for r in used]

@@ -210,3 +210,18 @@ def test_calibrate_refine_on_a_one_frame_video_is_a_one_line_error(
     assert code == 1
     (line,) = err.strip().splitlines()
     assert str(video) in line and "at least 10" in line
+
+
+def test_calibrate_on_frames_of_different_sizes_names_the_file(
+    tmp_path, capsys, turning, checkpoint
+):
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    for i, frame in enumerate(turning[:3]):
+        cv2.imwrite(str(folder / f"{i}.png"), frame[..., ::-1])
+    cv2.imwrite(str(folder / "3.png"), cv2.resize(turning[3], (160, 48))[..., ::-1])
+    code = calibrate.main([str(folder), "--sequence", "--refine", "--checkpoint", checkpoint])
+    _, err = capsys.readouterr()
+    assert code == 1
+    (line,) = err.strip().splitlines()
+    assert str(folder / "3.png") in line and "160x48" in line
