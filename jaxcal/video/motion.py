@@ -50,10 +50,10 @@ def window_motion(frames, poses: np.ndarray, window: int = WINDOW_FRAMES) -> lis
     ``frames``: the registered frames' indices (sorted), ``poses`` their ``(n, 4, 4)`` poses; a
     window runs from a registered frame to the last registered frame at most ``window`` later."""
     frames = np.asarray(frames, np.int64)
+    if len(frames) < 2:
+        return []
     windows, step = [], max(1, window // 2)
-    for start in range(
-        int(frames[0]) if len(frames) else 0, int(frames[-1]) if len(frames) else 0, step
-    ):
+    for start in range(int(frames[0]), int(frames[-1]), step):
         inside = np.flatnonzero((frames >= start) & (frames <= start + window))
         if len(inside) < 2:
             continue
