@@ -131,7 +131,7 @@ def mapping_job(job: dict) -> dict:
     return {"row": job["row"], "verification": verification} | result
 
 
-def map_rows(seq: sequence.Sequence, cameras: dict, work: Path, options) -> dict:
+def map_rows(seq: sequence.Sequence, cameras: dict, work: Path, options, *, selfcal=True):
     """Every row's mapping run scored with evo: ``{row: scored run}``."""
     image_dir = work / "frames"
     names = colmap.frame_names(len(seq.frames))
@@ -139,7 +139,8 @@ def map_rows(seq: sequence.Sequence, cameras: dict, work: Path, options) -> dict
     shared = work / "shared.db"
     colmap.build_database(image_dir, names, shared, seq.hw, guess, options)
     specs = {row: methods.division_spec(camera, seq.hw) for row, camera in cameras.items()}
-    specs["colmap_selfcal"] = guess
+    if selfcal:
+        specs["colmap_selfcal"] = guess
     jobs = [
         {
             "row": row, "spec": spec, "shared_db": str(shared), "db_path": str(work / f"{row}.db"),
@@ -159,7 +160,7 @@ def map_rows(seq: sequence.Sequence, cameras: dict, work: Path, options) -> dict
     return scored
 
 
-def evaluate_drive(seq: sequence.Sequence, *, map_it: bool, options) -> dict:
+def evaluate_drive(seq: sequence.Sequence, *, map_it: bool, options, rows=ROWS) -> dict:
     with tempfile.TemporaryDirectory(prefix="refine-") as temporary:
         work = Path(temporary)
         calibration = run_calibrate(seq, work)
@@ -182,9 +183,10 @@ def evaluate_drive(seq: sequence.Sequence, *, map_it: bool, options) -> dict:
             drive["errors"]["drifted"] = errors(camera_of(drifted), seq.camera, seq.hw)
         if map_it:
             started = time.perf_counter()
-            drive["runs"] = map_rows(seq, cameras, work, options)
+            mapped = {row: camera for row, camera in cameras.items() if row in rows}
+            drive["runs"] = map_rows(seq, mapped, work, options, selfcal="colmap_selfcal" in rows)
             drive["mapping_seconds"] = time.perf_counter() - started
-            selfcal = drive["runs"]["colmap_selfcal"]["camera_params"]
+            selfcal = drive["runs"].get("colmap_selfcal", {}).get("camera_params")
             if selfcal is not None:
                 camera = Camera.from_colmap(selfcal, seq.hw)
                 drive["errors"]["colmap_selfcal"] = errors(camera, seq.camera, seq.hw)
@@ -192,8 +194,8 @@ def evaluate_drive(seq: sequence.Sequence, *, map_it: bool, options) -> dict:
 
 
 def ate_of(drive: dict, row: str) -> float | None:
-    run = drive["runs"][row]
-    return None if run["failed"] else run["ate"]["rmse"]
+    run = drive["runs"].get(row)
+    return None if run is None or run["failed"] else run["ate"]["rmse"]
 
 
 def summarize(drives: list[dict]) -> dict:
@@ -202,7 +204,7 @@ def summarize(drives: list[dict]) -> dict:
         row: [
             (ate_of(d, row) or float("inf")) / ate_of(d, "ground_truth")
             for d in turning
-            if ate_of(d, "ground_truth")
+            if ate_of(d, "ground_truth") and row in d["runs"]
         ]
         for row in ROWS
     }
@@ -249,10 +251,11 @@ def markdown_table(results: dict) -> str:
                 else (f"{e['f_rel']:+.3f}", f"{e['cx_px']:+.1f}, {e['cy_px']:+.1f}",
                       f"{e['lam_image_rel']:.3f}")
             )  # fmt: skip
-            ate_text = _fmt(ate) if "runs" in d else "-"
+            mapped = row in d.get("runs", {})
+            ate_text, ratio_text = (_fmt(ate), _fmt(ratio, ".2f")) if mapped else ("-", "-")
             lines.append(
-                f"| {d['name']} | {turns} | {verdict} | {label} | {ate_text} | "
-                f"{_fmt(ratio, '.2f') if 'runs' in d else '-'} | {' | '.join(errs)} |"
+                f"| {d['name']} | {turns} | {verdict} | {label} | {ate_text} | {ratio_text} | "
+                f"{' | '.join(errs)} |"
             )
     s = results["summary"]
     lines += [
@@ -269,6 +272,21 @@ def markdown_table(results: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def merge(directories: list[Path], out: Path) -> int:
+    """The drives of several runs' ``results.json`` (by scene seed) in one set of outputs."""
+    runs = [json.loads((d / "results.json").read_text()) for d in directories]
+    drives = {d["sequence"]["seed"]: d for run in runs for d in run["drives"]}
+    ordered = [drives[s] for s in sorted(drives, key=lambda s: ("runs" not in drives[s], s))]
+    results = {
+        "command": " ; ".join(run["command"] for run in runs),
+        "frames": runs[0]["frames"], "hw": runs[0]["hw"], "drives": ordered,
+        "summary": summarize(ordered), "seconds": [run["seconds"] for run in runs],
+    }  # fmt: skip
+    write_outputs(out, results, markdown_table(results))
+    print(markdown_table(results))
+    return 0
+
+
 def main(argv: list[str] | None = None) -> int:
     import argparse
 
@@ -278,18 +296,27 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", type=Path, default=DEFAULT_OUT)
     parser.add_argument("--frames", type=int, default=300)
     parser.add_argument("--hw", type=int, nargs=2, default=(188, 621))
+    parser.add_argument("--only", type=int, nargs="+", metavar="SEED", help="these drives only")
+    parser.add_argument("--rows", nargs="+", choices=ROWS, default=list(ROWS), help="mapped rows")
+    parser.add_argument(
+        "--merge", type=Path, nargs="+", metavar="DIR", help="merge the results.json of runs"
+    )
     args = parser.parse_args(argv)
+    if args.merge:
+        return merge(args.merge, args.out)
     options = colmap.ColmapOptions()
     turning, straight = choose_drives(args.frames)
     cameras = video_calibration.draw_cameras(len(turning) + len(straight), CAMERA_SEED)
     started, drives = time.perf_counter(), []
     for seed, camera in zip(turning + straight, cameras, strict=True):
+        if args.only and seed not in args.only:
+            continue
         t = time.perf_counter()
         seq = sequence.rendered_sequence(
             seed, args.frames, hw=tuple(args.hw), lam=float(camera.lam), camera=camera
         )
         render_seconds = time.perf_counter() - t
-        drive = evaluate_drive(seq, map_it=seed in turning, options=options)
+        drive = evaluate_drive(seq, map_it=seed in turning, options=options, rows=args.rows)
         drive["render_seconds"] = render_seconds
         drives.append(drive)
         print(f"{seq.name}: done in {time.perf_counter() - t:.0f} s", file=sys.stderr, flush=True)
