@@ -42,6 +42,11 @@ def _drive(motion_name: str) -> np.ndarray:
 
 
 @pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory):
+    return str(write_tiny_checkpoint(tmp_path_factory.mktemp("model") / "tiny.safetensors"))
+
+
+@pytest.fixture(scope="module")
 def turning():
     return _drive("drive")
 
@@ -93,10 +98,11 @@ def test_forward_motion_is_degenerate_and_keeps_the_single_frame_camera(forward)
     assert result.registered_frames == N_FRAMES and result.reprojection_error_px < 1.0
 
 
-def test_a_static_camera_falls_back_with_a_warning(turning):
+def test_a_static_camera_falls_back_to_the_networks_estimate_with_a_warning(turning, checkpoint):
     frames = np.repeat(turning[:1], 12, axis=0)
-    result = calibrate_video(frames, initial=INITIAL)
-    assert result.method == "single_frame" and result.camera == INITIAL
+    result = calibrate_video(frames, checkpoint=checkpoint)
+    assert result.provenance["initial"]["n"] == 12
+    assert result.method == "single_frame" and result.camera == result.initial
     (warning,) = result.warnings
     assert "could not be reconstructed" in warning
 
@@ -168,11 +174,6 @@ def test_bad_inputs_are_one_line_errors_naming_the_file(tmp_path, turning):
 
 
 # ---- the command line ----------------------------------------------------------------------------
-
-
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
-    return str(write_tiny_checkpoint(tmp_path_factory.mktemp("model") / "tiny.safetensors"))
 
 
 def test_calibrate_refine_prints_writes_and_exports_the_refinement(

@@ -418,10 +418,15 @@ def calibrate_video(
     provenance["stride"] = int(kept[1] - kept[0]) if len(kept) > 1 else 1
     with tempfile.TemporaryDirectory(prefix="jaxcal-video-") as temporary:
         work = Path(work_dir) if work_dir is not None else Path(temporary)
-        model, spec, timings = _reconstruct(
-            frames[kept], hw, initial, work, refine_principal_point=refine_principal_point,
-            seed=seed, options=options, progress=progress,
-        )  # fmt: skip
+        try:
+            model, spec, timings = _reconstruct(
+                frames[kept], hw, initial, work, refine_principal_point=refine_principal_point,
+                seed=seed, options=options, progress=progress,
+            )  # fmt: skip
+        except RuntimeError as error:  # pycolmap's own failures (no features, a broken model)
+            message = str(error).strip().splitlines()[:1] or ["no reason given"]
+            warning = f"pycolmap failed ({message[0]}); keeping the single-frame estimate"
+            return _single_frame(initial, hw, len(kept), provenance, warning)
         provenance |= timings
         return _result(model, spec, initial, hw, len(kept), provenance)
 
