@@ -40,6 +40,8 @@ MAX_FRAMES = 300
 CALIB_FRAMES = 100  # the paper's: the single-frame estimate is the median over these
 # Below this fraction of the frames registered the reconstruction broke: its camera is not used.
 MIN_REGISTERED_FRACTION = 0.5
+# A smaller model than the largest is used for its turn when it holds this many frames.
+MIN_MODEL_FRAMES = 20
 # A refined camera whose focal length the bundle adjustment's covariance leaves this uncertain
 # (relative standard deviation) is not fixed by the video; a turn in a rendered drive fixes it
 # to a few tenths of a per cent.
@@ -345,7 +347,22 @@ def _reconstruct(
         database, work / "frames", work / "sparse", spec, seed, options, on_frame=lambda: advance(1)
     )
     timings["mapping_seconds"] = time.perf_counter() - started - timings["features_seconds"]
-    return (models[0] if models else None), spec, timings
+    return models, spec, timings
+
+
+def choose_model(models: list) -> tuple[object | None, dict | None]:
+    """The model whose camera to use and the :func:`jaxcal.video.motion.verdict` of its poses:
+    the largest model whose motion fixes ``f`` and ``lam`` and holds at least
+    :data:`MIN_MODEL_FRAMES` frames, else the largest. Where the mapper broke the sequence into
+    several models, the turn may lie in a smaller one."""
+    judged = []
+    for model in models:
+        frames, poses = colmap.trajectory(model)
+        judged.append((model, motion.verdict(motion.window_motion(frames, poses))))
+    for model, verdict in judged:
+        if verdict["verdict"] == "observable" and model.num_reg_images() >= MIN_MODEL_FRAMES:
+            return model, verdict
+    return judged[0] if judged else (None, None)
 
 
 def _keep_initial(model, initial: Camera, hw) -> float:
@@ -419,7 +436,7 @@ def calibrate_video(
     with tempfile.TemporaryDirectory(prefix="jaxcal-video-") as temporary:
         work = Path(work_dir) if work_dir is not None else Path(temporary)
         try:
-            model, spec, timings = _reconstruct(
+            models, spec, timings = _reconstruct(
                 frames[kept], hw, initial, work, refine_principal_point=refine_principal_point,
                 seed=seed, options=options, progress=progress,
             )  # fmt: skip
@@ -427,8 +444,8 @@ def calibrate_video(
             message = str(error).strip().splitlines()[:1] or ["no reason given"]
             warning = f"pycolmap failed ({message[0]}); keeping the single-frame estimate"
             return _single_frame(initial, hw, len(kept), provenance, warning)
-        provenance |= timings
-        return _result(model, spec, initial, hw, len(kept), provenance)
+        provenance |= timings | {"models": [int(m.num_reg_images()) for m in models]}
+        return _result(models, spec, initial, hw, len(kept), provenance)
 
 
 def _single_frame(
@@ -445,17 +462,18 @@ def _text(value) -> str:
     return "unknown" if value is None else f"{value:.3g}"
 
 
-def _result(model, spec, initial: Camera, hw, used: int, provenance: dict) -> VideoCalibration:
+def _result(models, spec, initial: Camera, hw, used: int, provenance: dict) -> VideoCalibration:
     keep = "keeping the single-frame estimate"
-    registered = 0 if model is None else int(model.num_reg_images())
-    if registered < max(3, math.ceil(MIN_REGISTERED_FRACTION * used)):
+    largest = int(models[0].num_reg_images()) if models else 0
+    if largest < max(3, math.ceil(MIN_REGISTERED_FRACTION * used)):
+        registered = largest
         warning = (
             f"the video could not be reconstructed ({registered} of {used} frames registered: "
             f"too little texture or motion?); {keep}"
         )
         return _single_frame(initial, hw, used, provenance, warning, registered=registered)
-    frames, poses = colmap.trajectory(model)
-    degeneracy = motion.verdict(motion.window_motion(frames, poses))
+    model, degeneracy = choose_model(models)
+    registered = int(model.num_reg_images())
     (camera,) = model.cameras.values()
     refined = Camera.from_colmap(list(camera.params), hw)
     if degeneracy["verdict"] == "degenerate":
