@@ -62,7 +62,11 @@ def refine_aggregate(aggregate: dict, frames, records, *, progress=None) -> tupl
     method = aggregate["method"]
     if result.method == "bundle_adjusted":
         method += ", refined by bundle adjustment"
-    return {**aggregate, **refined, "method": method, "refinement": result.to_dict()}, result
+    out = {**aggregate, **refined, "method": method, "refinement": result.to_dict()}
+    if result.method == "bundle_adjusted" and "std" in aggregate:
+        # What the bundle adjustment refined carries its covariance's std, the rest the frames'.
+        out["std"] = {n: result.std.get(n) or aggregate["std"][n] for n in aggregate["std"]}
+    return out, result
 
 
 def _value(value, fmt: str) -> str:
