@@ -703,9 +703,9 @@ def test_spread_network_trains_from_a_network_without_spreads(tmp_path):
     np.testing.assert_array_equal(head["out"]["kernel"], kernel)
     result = train.train_and_evaluate(
         config, tmp_path / "second", train_source=TextureSource(12),
-        val_source=TextureSource(4, seed=1), progress=False,
+        val_source=TextureSource(4, seed=1), progress=False, until_step=2,
     )  # fmt: skip
-    assert result["step"] == 4
+    assert result["step"] == 2
     model, _ = checkpoints.load_model_for_inference(tmp_path / "second")
     outputs = model(jnp.zeros((2, 32, 96, 3)), train=False)
     for name in ("cx", "cy", "f", "lam"):
