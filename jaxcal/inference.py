@@ -252,6 +252,37 @@ class Predictor:
         return camera, Camera(*(getattr(spreads, n) * t[n] for n in PARAMETER_NAMES))
 
 
+def padded_batches(images, batch: int):
+    """``(chunk, count)`` over ``images (N, H, W, 3)`` in order: every chunk ``batch`` long (the
+    last padded with repeats of its last image, ``count`` the real ones), so that a jitted
+    predictor compiles once."""
+    for start in range(0, len(images), batch):
+        chunk = np.asarray(images[start : start + batch])
+        count = len(chunk)
+        if count < batch:
+            chunk = np.concatenate([chunk, np.repeat(chunk[-1:], batch - count, axis=0)])
+        yield chunk, count
+
+
+def camera_rows(camera: Camera, count: int) -> np.ndarray:
+    """The first ``count`` estimates of a batched ``camera`` as ``(count, 4)`` float64 rows in
+    :data:`jaxcal.camera.PARAMETER_NAMES` order ``(f, cx, cy, lam)``."""
+    return np.stack([np.asarray(getattr(camera, n), np.float64) for n in PARAMETER_NAMES], 1)[
+        :count
+    ]
+
+
+def predict_rows(predictor, images, *, batch: int = 8, advance=None) -> np.ndarray:
+    """The predictor's ``(f, cx, cy, lam)`` ``(N, 4)`` float64 for ``images (N, H, W, 3)`` of
+    one size, in :func:`padded_batches`; ``advance(count)`` after each (a progress bar)."""
+    rows = []
+    for chunk, count in padded_batches(images, batch):
+        rows.append(camera_rows(predictor(chunk), count))
+        if advance is not None:
+            advance(count)
+    return np.concatenate(rows) if rows else np.zeros((0, 4))
+
+
 def average_cameras(cameras) -> Camera:
     """One :class:`Camera` from several estimates of the same images: ``f`` their geometric
     mean (its errors are relative), ``cx``, ``cy`` and ``lam`` their arithmetic means."""

@@ -13,8 +13,6 @@ import dataclasses
 
 import numpy as np
 
-from jaxcal.camera import PARAMETER_NAMES
-
 MODEL_LABELS = {"deepsup": "DeepSup", "multitask": "MultiTask"}
 
 
@@ -90,15 +88,7 @@ def load_networks(checkpoints, *, mirror: bool = False) -> dict[str, Network]:
 
 def predict_parameters(predictor, images: np.ndarray, *, batch: int = 8) -> np.ndarray:
     """Per-image ``(f, cx, cy, lam)`` ``(N, 4)`` float64 (normalized, each image's own
-    convention) for ``images (N, H, W, 3)`` of one size. Batches are all ``batch`` long (the
-    last one padded with repeats), so the predictor compiles once."""
-    rows = []
-    for start in range(0, len(images), batch):
-        chunk = np.asarray(images[start : start + batch])
-        count = len(chunk)
-        if count < batch:
-            chunk = np.concatenate([chunk, np.repeat(chunk[-1:], batch - count, axis=0)])
-        camera = predictor(chunk)
-        fields = np.stack([np.asarray(getattr(camera, n), np.float64) for n in PARAMETER_NAMES], 1)
-        rows.append(fields[:count])
-    return np.concatenate(rows) if rows else np.zeros((0, 4))
+    convention) for ``images (N, H, W, 3)`` of one size (:func:`jaxcal.inference.predict_rows`)."""
+    from jaxcal.inference import predict_rows
+
+    return predict_rows(predictor, images, batch=batch)

@@ -42,20 +42,15 @@ LEVELS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
 def estimates(predictor, images, *, batch: int = 8) -> tuple[np.ndarray, np.ndarray]:
     """``(values, spreads)``, each ``(N, 4)`` float64 in :data:`PARAMETER_NAMES` order, the
     spreads with the predictor's temperature; batches padded to one compiled shape."""
+    from jaxcal.inference import camera_rows, padded_batches
+
     values, spreads = [], []
-    for start in range(0, len(images), batch):
-        chunk = np.asarray(images[start : start + batch])
-        count = len(chunk)
-        if count < batch:
-            chunk = np.concatenate([chunk, np.repeat(chunk[-1:], batch - count, axis=0)])
+    for chunk, count in padded_batches(images, batch):
         camera, spread = predictor.estimate(chunk)
         if spread is None:
             raise SystemExit(f"error: {predictor.checkpoint} has no spread heads")
-        for out, fields in ((values, camera), (spreads, spread)):
-            stacked = np.stack(
-                [np.asarray(getattr(fields, n), np.float64) for n in PARAMETER_NAMES]
-            )
-            out.append(stacked.T[:count])
+        values.append(camera_rows(camera, count))
+        spreads.append(camera_rows(spread, count))
     return np.concatenate(values), np.concatenate(spreads)
 
 

@@ -251,24 +251,6 @@ def thin(n_frames: int, max_frames: int) -> np.ndarray:
 # ---- step 1: the single-frame estimate ------------------------------------------------------
 
 
-def network_rows(predictor, frames: np.ndarray, *, batch: int = 8, advance=None) -> np.ndarray:
-    """The network's ``(f, cx, cy, lam)`` ``(N, 4)`` for ``frames (N, H, W, 3)``; batches are all
-    ``batch`` long (the last padded with repeats), so that it compiles once."""
-    rows = []
-    for start in range(0, len(frames), batch):
-        chunk = np.asarray(frames[start : start + batch])
-        count = len(chunk)
-        if count < batch:
-            chunk = np.concatenate([chunk, np.repeat(chunk[-1:], batch - count, axis=0)])
-        camera = predictor(chunk)
-        rows.append(
-            np.stack([np.asarray(getattr(camera, n), np.float64) for n in PARAMETERS], 1)[:count]
-        )
-        if advance is not None:
-            advance(count)
-    return np.concatenate(rows)
-
-
 def single_frame_camera(
     frames: np.ndarray, predictor, *, calib_frames: int = CALIB_FRAMES, progress=None
 ) -> tuple[Camera, dict]:
@@ -277,10 +259,11 @@ def single_frame_camera(
     :data:`jaxcal.calibrate.MIN_POOLED_CURVES` straight curves; and how it was obtained."""
     from jaxcal.baselines.lines import estimate_lambda_frames
     from jaxcal.calibrate import MIN_POOLED_CURVES
+    from jaxcal.inference import predict_rows
 
     used = frames[:calib_frames]
     advance = _stage(progress, "single-frame estimate", len(used))
-    rows = network_rows(predictor, used, advance=advance)
+    rows = predict_rows(predictor, used, advance=advance)
     network = Camera(*np.median(rows, axis=0))
     note = {"source": "network median", "n": len(used), "checkpoint": str(predictor.checkpoint)}
     try:
