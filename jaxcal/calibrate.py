@@ -236,11 +236,13 @@ def _fused_record(image: np.ndarray, record: dict) -> dict:
     return with_warnings(result)
 
 
-def with_warnings(record: dict) -> dict:
-    """``record`` with ``warnings`` (:func:`jaxcal.fusion.evidence_warnings`) where it has any."""
-    from jaxcal.fusion import evidence_warnings
+def with_warnings(record: dict, *, fused: bool = True) -> dict:
+    """``record`` with ``warnings`` where it has any: a fused record's
+    (:func:`jaxcal.fusion.evidence_warnings`, its spreads' included), a network record's
+    spreads' alone (:func:`jaxcal.fusion.spread_warnings`)."""
+    from jaxcal.fusion import evidence_warnings, spread_warnings
 
-    warnings = evidence_warnings(record)
+    warnings = evidence_warnings(record) if fused else spread_warnings(record)
     return {**record, "warnings": warnings} if warnings else record
 
 
@@ -255,14 +257,6 @@ def estimate_batch(predictor, images: list[np.ndarray]):
     if getattr(predictor, "has_spread", False):
         return predictor.estimate(batch)
     return predictor(batch), None
-
-
-def with_spread_warnings(record: dict) -> dict:
-    """A network ``record`` with ``warnings`` where its own spreads call it unreliable."""
-    from jaxcal.fusion import spread_warnings
-
-    warnings = spread_warnings(record)
-    return {**record, "warnings": warnings} if warnings else record
 
 
 def _network_records(
@@ -294,7 +288,11 @@ def _network_records(
                         n: SQRT2 * float(np.asarray(getattr(spreads, n))[i])
                         for n in ("f", "cx", "cy", "lam")
                     }
-                yield _fused_record(frame.image, record) if fuse else with_spread_warnings(record)
+                yield (
+                    _fused_record(frame.image, record)
+                    if fuse
+                    else with_warnings(record, fused=False)
+                )
 
     for frame in frames:
         try:
