@@ -10,11 +10,6 @@ jaxcal: :class:`jaxcal.models.DeepSup` through the functional jit boundary of
 :mod:`jaxcal.train` (state donated). PyTorch: torch's eager CPU kernels (oneDNN), ``channels_last``
 tensors and model, the same layers — :func:`jaxcal.torch_convert.torch_resnet34` plus the
 position-keeping heads written out below — ``torch.optim.Adam``. Both get every CPU thread.
-Rounds alternate between the contenders so that load from other processes on a shared machine
-falls on all alike, in an order rotated one place per round (the one timed first after another
-framework's threads had run lost in every fixed order; each timing follows one untimed call of
-its own contender); the figure is the median over rounds, and the spread (min-max over rounds)
-is printed next to it. The figures below were measured in fixed orders.
 
 Variants (``--variants``): ``jaxcal`` (float32 as jaxcal trains: its compiler options,
 :mod:`jaxcal.compilation` -- YNNPACK keeps the reductions, the convolutions run on Eigen -- and
@@ -24,106 +19,10 @@ defaults: YNNPACK takes the convolutions too), ``jaxcal-ynn-off``, ``jaxcal-oned
 autocast. ``--xla-flags`` sets ``XLA_FLAGS`` before jax loads, for other levers. The last
 output line is one JSON object with every figure.
 
-Measured on the 2-core x86 machine with nothing else running (jax 0.10.2, torch 2.13.0, width
-64); the machine's speed drifts between runs (PyTorch's train figure moved from 9.6 to 6.2 to
-7.3 img/s within the hour), so compare within a run. img/s jaxcal / PyTorch and the ratio:
-
-- ``--sizes 128x384 --rounds 3 --steps 2 --variants jaxcal jaxcal-no-barrier
-  jaxcal-xla-default``, batch 16: train 5.61 / 7.32 (**0.77x**; without the barrier 0.73x,
-  XLA's defaults 0.48x); inference 25.9 / 30.6 (**0.85x**; XLA's defaults 0.66x). A run of
-  ``jaxcal`` against ``jaxcal-no-barrier`` alone: train 0.97x against 0.84x (+16 %).
-- ``--sizes 320x960 --rounds 3 --steps 2 --variants jaxcal jaxcal-no-barrier
-  jaxcal-xla-default``, batch 4 (the paper's input): train 1.16 / 1.29 (**0.90x**; without the
-  barrier 0.76x, XLA's defaults 0.42x); inference 3.50 / 3.42 (**1.02x**; XLA's defaults 0.77x).
-- Before the barrier, ``--sizes 128x384 320x960 --variants jaxcal jaxcal-xla-default
-  jaxcal-bf16 --with-synthesis``: 128x384 train 6.86 / 9.64 (0.71x; XLA's defaults 0.45x, bf16
-  0.63x, with the on-device synthesis 0.70x), inference 26.7 / 33.0 (0.81x; defaults 0.59x);
-  320x960 batch 4 train 0.76 / 1.09 (0.70x; defaults 0.46x; with synthesis 0.75x), inference
-  4.50 / 5.06 (0.89x; defaults 0.73x).
-
-Where the time went (a profile of the train step at 128x384, ``jax.profiler`` thunk times,
-before the barrier): of 2.4 s per step, about 0.74 s were the transposes XLA inserts in front of
-each Eigen weight-gradient convolution (the activation to channels-major, the batch minor),
-fused with the recomputed BatchNorm and ReLU: such a fused transpose runs 5x slower than a plain
-one (8.5 vs 1.6 ms for a 16x32x96x64 tensor). An optimization barrier is removed by the CPU
-pipeline and no XLA flag keeps the fusion apart; YNNPACK's element-wise fusions do, but cost
-more elsewhere (0.63x); the one-trip loop of :func:`jaxcal.compilation.weight_gradient_input`
-does. Writing the weight gradient as GEMMs (nine shifted taps, or one im2col) was 3-4x slower
-than Eigen's convolution.
-The >= 1.0x target is met for inference at 320x960 only (1.02x); training is at 0.77-0.90x.
-
-Three more XLA levers (``--sizes 128x384 --rounds 3 --steps 2``, two runs with the variants in
-opposite orders; batch 16): train ``jaxcal`` 0.55x / 0.81x, ``jaxcal-concurrent`` 0.73x / 0.77x,
-``jaxcal-vec512`` 0.76x / 0.74x, ``jaxcal-fast-math`` 0.66x (first run only) -- the order moved
-the train figures more than the levers did (the variant timed first in a round lost in both
-runs): no lever closes the training gap. Inference: ``jaxcal`` 0.85x / 0.72x,
-``jaxcal-concurrent`` 0.94x / 0.92x, ``jaxcal-vec512`` 0.99x / 0.93x, ``jaxcal-fast-math``
-1.00x: the 512-bit vectors and the concurrency scheduler helped inference in both orders.
-
-In rotated rounds (``--sizes 128x384 --rounds 4 --steps 2 --variants jaxcal jaxcal-vec512
-jaxcal-concurrent``, idle cores): train ``jaxcal`` 6.46 img/s (0.69x PyTorch's 9.32),
-``jaxcal-vec512`` 0.62x, ``jaxcal-concurrent`` **0.76x**; inference ``jaxcal`` 24.4 img/s
-(0.73x PyTorch's 33.5), ``jaxcal-vec512`` 0.83x, ``jaxcal-concurrent`` **0.83x**. The
-concurrency scheduler led ``jaxcal`` on inference in all three runs (+11 %, +28 %, +14 %) and on
-training in two of three (+33 %, -5 %, +10 %): the candidate for ``jaxcal.compilation``'s
-options. Neither reaches 1.0x. After the switch (``--variants jaxcal jaxcal-default-scheduler``,
-the same flags): train 6.96 against 6.45 img/s (0.84x against 0.77x PyTorch's 8.32), inference
-26.3 against 29.1 (0.73x against 0.81x PyTorch's 36.1): on inference the fourth run went the
-other way (-10 %), so the scheduler's inference gain is within the machine's drift; on training
-it led three runs of four. At the paper's input (``--sizes 320x960 --rounds 3 --steps 2
---variants jaxcal jaxcal-default-scheduler``, batch 4, idle cores): train 1.274 against 1.273
-img/s (0.77x PyTorch's 1.65 both), inference 5.03 against 5.06 (0.87x against 0.88x PyTorch's
-5.76): at 320x960 the scheduler changes nothing.
-
-Winograd's F(2x2, 3x3) for the 128-256 channel convolutions when they are evaluated
-(:mod:`jaxcal.winograd`; ``--variants jaxcal jaxcal-no-winograd``, idle cores; the training
-step differentiates, so it runs XLA's convolution either way): at 128x384 (``--rounds 3``)
-inference 22.0 against 19.6 img/s, **0.96x** against 0.85x PyTorch's 23.0, training 0.88x and
-0.89x. At 320x960, in the same run, inference 2.46 against 2.58 img/s (0.92x against 0.96x; its
-spread 2.36-3.09); run again with ``--rounds 5``, 3.31 against 3.06 img/s, **0.95x** against
-0.87x PyTorch's 3.49, training 1.03x and 1.04x. In a run that shared the cores with other work:
-+12 % at 128x384 and +14 % at 320x960. So Winograd's algorithm gains about a tenth on inference
-in four runs of five and leaves it just under PyTorch's; the >= 1.0x target is still not met.
-Kernels transformed once, as the predictor does at load (``jaxcal.models.
-prepare_for_inference``; ``jaxcal`` now, against ``jaxcal-unprepared``, which transforms them in
-every call and keeps Winograd's algorithm to 128-256 channels; ``--sizes 128x384 320x960
---rounds 3 --steps 2 --variants jaxcal jaxcal-unprepared``, idle cores): inference at 128x384
-27.5 against 23.3 img/s, **1.13x** against 0.96x PyTorch's 24.4; at 320x960 3.90 against 3.40,
-**1.18x** against 1.02x PyTorch's 3.32 (spreads 3.36-3.94 and 3.35-3.43). Run again with the
-two variants in the other order (a slower spell of the machine: PyTorch 21.4 and 3.33 img/s):
-**1.09x** against 0.96x and **1.13x** against 0.99x. The 512-channel layers now gain too. The
->= 1.0x target is met for inference in both runs; training 0.90x and 0.98x at 128x384, 1.01x at
-320x960 (the training step differentiates, so it runs XLA's convolution either way).
-The ``jaxcal-onednn`` variant changes nothing on this jaxlib: its compiled programs hold the
-same Eigen convolutions and no oneDNN call (XLA was built without oneDNN).
-
-The C heap (:mod:`jaxcal.allocator`, which ``import jaxcal`` applies, so PyTorch in the same
-process gets it too; ``JAXCAL_TUNE_MALLOC=0`` before the run to compare): glibc had served every
-large buffer of every step with fresh pages. ``--sizes 128x384 320x960 --rounds 3 --steps 2
---variants jaxcal``, off and on, twice each (a slower day of the machine: PyTorch's 128x384
-train step 4.7-6.3 img/s): 128x384 train 4.59 and 5.30 img/s off, 6.01 and 5.86 on (+13 to
-+31 %), PyTorch's alike (4.67 and 5.75 off, 6.33 and 6.00 on), so the ratio stayed at 0.92-0.98x;
-at 320x960 +7 %. Inference moved within the drift.
-
-Winograd's algorithm in the training step too, and F(4x4, 3x3) instead of F(2x2, 3x3)
-(:mod:`jaxcal.winograd`: the forward pass and the input's gradient of the 64-256 channel
-layers, 64-512 for a prepared inference network), against ``jaxcal-xla-training`` (XLA's
-convolution forward and backward in the training step) and ``jaxcal-no-winograd``:
-``--sizes 128x384 320x960 --rounds 3 --steps 2 --variants jaxcal jaxcal-xla-training
-jaxcal-no-winograd``, idle cores:
-
-- 128x384: train 6.55 img/s, **1.02x** PyTorch's 6.42 (XLA's training convolution 0.91x, no
-  Winograd at all 0.90x); inference 29.4 img/s, **1.30x** PyTorch's 22.6 (no Winograd 0.84x);
-- 320x960: train 0.96 img/s, **1.10x** PyTorch's 0.87 (0.98x, 0.97x); inference 5.01 img/s,
-  **1.36x** PyTorch's 3.68 (0.84x);
-- run again with the variants in the opposite order: train **1.04x** (0.94x, 1.00x) and
-  **1.13x** (0.98x, 1.04x), inference **1.32x** (0.85x) and **1.33x** (0.81x).
-
-The >= 1.0x target is met for training and inference at both sizes, in both runs.
-
-With F(2x2, 3x3) in the training step (the same two 128-256 channel ranges; two runs, the
-variants in either order): train 1.04x and 0.95x at 128x384 against 0.97x and 0.89x with XLA's
-training convolution, 1.05x and 1.00x at 320x960 against 0.87x and 0.99x.
+Rounds are timed by :func:`measure.measure` (balanced orders, paired ratios with 90 %
+intervals, inconclusive beyond +-10 %); the ratio of each variant is against ``pytorch``. This
+script compares jaxcal's levers; the claim against PyTorch at its best over the shapes users run
+is :mod:`bench_sweep`'s. The levers' history: docs/performance.md.
 """
 
 from __future__ import annotations
@@ -132,10 +31,7 @@ import argparse
 import contextlib
 import json
 import os
-import platform
-import statistics
 import sys
-import time
 import typing
 import unittest.mock
 
@@ -146,8 +42,10 @@ def parse_args(argv=None):
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", nargs="+", default=list(SIZES), choices=list(SIZES))
     parser.add_argument("--batch", type=int, help="override the per-size batch (16 and 4)")
-    parser.add_argument("--rounds", type=int, default=5)
-    parser.add_argument("--steps", type=int, default=3, help="timed steps per round")
+    parser.add_argument("--rounds", type=int, default=6, help="at least this many rounds")
+    parser.add_argument("--max-rounds", type=int, default=24)
+    parser.add_argument("--timing-seconds", type=float, default=1.5, help="per timing")
+    parser.add_argument("--label", help="write the raw record to benchmarks/results/train/")
     parser.add_argument("--xla-flags", default=None, help="XLA_FLAGS for jax (set before import)")
     parser.add_argument(
         "--variants", nargs="+", default=["jaxcal", "jaxcal-xla-default", "jaxcal-bf16"],
@@ -172,6 +70,9 @@ import optax  # noqa: E402
 from flax import nnx  # noqa: E402
 
 from jaxcal import checkpoints, compilation, models, winograd  # noqa: E402
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import measure  # noqa: E402
 
 NAMES = ("cx", "cy", "f", "lam")
 
@@ -286,13 +187,15 @@ def fusion_barrier(enabled: bool):
     return unittest.mock.patch.object(compilation, "weight_gradient_input", lambda x: x)
 
 
-def jax_programs(hw, batch, variant: Variant):
+def jax_programs(hw, batch, variant: Variant, width: int = 64):
     """``(train_step(state, images, labels) -> state, infer(state, images) -> outputs,
     initial state)`` of a :class:`Variant`. With prepared kernels, ``infer`` transforms them
     from the state it first sees, once, outside its compiled program."""
     compute_dtype, compiler_options, barrier, conv, training_conv = variant
     fast_conv = conv != "off"
-    model = models.create_model("deepsup", compute_dtype=compute_dtype, rngs=nnx.Rngs(0))
+    model = models.create_model(
+        "deepsup", width=width, compute_dtype=compute_dtype, rngs=nnx.Rngs(0)
+    )
     graphdef, model_state = checkpoints.split_model(model)
     tx = optax.adam(1e-3)
     widths = {k: hi - lo for k, (lo, hi) in models.PAPER_RANGES.items()}
@@ -377,7 +280,7 @@ def jax_synthesis_step(hw, batch):
 # ---- PyTorch -----------------------------------------------------------------------------------
 
 
-def torch_model(torch):
+def torch_model(torch, width: int = 64):
     """DeepSup in PyTorch: torchvision's ResNet-34 layout and the same position-keeping heads."""
     from torch import nn
 
@@ -420,9 +323,10 @@ def torch_model(torch):
     class DeepSup(nn.Module):
         def __init__(self):
             super().__init__()
-            self.backbone = torch_resnet34(64)
-            self.principal_point_head = Head(256, ("cx", "cy"), 256, 128)
-            self.focal_distortion_head = Head(512, ("f", "lam"), 256, 128)
+            self.backbone = torch_resnet34(width)
+            features, hidden = 4 * width, max(2 * width, 8)  # as jaxcal.models.DeepSup's
+            self.principal_point_head = Head(4 * width, ("cx", "cy"), features, hidden)
+            self.focal_distortion_head = Head(8 * width, ("f", "lam"), features, hidden)
 
         def forward(self, x):
             b = self.backbone
@@ -436,8 +340,8 @@ def torch_model(torch):
     return DeepSup().to(memory_format=torch.channels_last)
 
 
-def torch_programs(torch, hw, batch, *, bf16=False):
-    model = torch_model(torch)
+def torch_programs(torch, hw, batch, *, bf16=False, width: int = 64):
+    model = torch_model(torch, width)
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
     widths = torch.tensor([0.1, 0.1, 1.2, 1.0])
     rng = np.random.default_rng(0)
@@ -473,44 +377,19 @@ def random_labels(rng, batch):
 # ---- timing ------------------------------------------------------------------------------------
 
 
-def images_per_second(fn, batch, steps):
-    """``(images per wall second, images per CPU second of this process)``: the second counts
-    only the time this process ran (all its threads), so it moves less with other load — though
-    threads that spin while waiting (OpenMP's) count against it."""
-    wall, cpu = time.perf_counter(), time.process_time()
-    for _ in range(steps):
-        fn()
-    return batch * steps / (time.perf_counter() - wall), batch * steps / (time.process_time() - cpu)
+def measure_contenders(contenders: dict, batch: int, args) -> dict:
+    """:func:`measure.measure` of ``contenders``, each jaxcal variant's ratio against
+    ``pytorch`` (where PyTorch runs)."""
 
+    def ratios(samples):
+        if "pytorch" not in samples:
+            return []
+        return [(name, "pytorch") for name in samples if name.startswith("jaxcal")]
 
-def round_orders(names: list, rounds: int) -> list[list]:
-    """The contenders' order in each round, rotated one place per round: the one timed first
-    after another framework's threads ran lost in every fixed order, so each takes that place
-    equally often (with ``rounds`` a multiple of the contenders' count)."""
-    return [names[r % len(names) :] + names[: r % len(names)] for r in range(rounds)]
-
-
-def measure(contenders: dict, batch: int, rounds: int, steps: int) -> dict:
-    """Warm every contender, then rounds in rotated orders, each timing preceded by one untimed
-    call of the same contender (its thread pool and caches warm again after the other one's);
-    per contender the median and range."""
-    for fn in contenders.values():
-        fn()
-        fn()
-    samples = {name: [] for name in contenders}
-    for order in round_orders(list(contenders), rounds):
-        for name in order:
-            contenders[name]()
-            samples[name].append(images_per_second(contenders[name], batch, steps))
-    return {
-        name: {
-            "median": statistics.median(w for w, _ in v),
-            "min": min(w for w, _ in v),
-            "max": max(w for w, _ in v),
-            "per_cpu_second": statistics.median(c for _, c in v),
-        }
-        for name, v in samples.items()
-    }
+    return measure.measure(
+        contenders, batch, ratios=ratios, min_rounds=args.rounds, max_rounds=args.max_rounds,
+        timing_seconds=args.timing_seconds,
+    )  # fmt: skip
 
 
 def jax_contenders(name, hw, batch, images, labels):
@@ -548,18 +427,14 @@ def bench_size(hw, batch, args, torch):
             )
     result = {
         "batch": batch,
-        "train": measure(train_contenders, batch, args.rounds, args.steps),
-        "inference": measure(infer_contenders, batch, args.rounds, args.steps),
+        "train": measure_contenders(train_contenders, batch, args),
+        "inference": measure_contenders(infer_contenders, batch, args),
     }
-    if torch is not None:
-        for job in ("train", "inference"):
-            reference = result[job]["pytorch"]["median"]
-            result[job]["ratio_vs_pytorch"] = {
-                name: figures["median"] / reference
-                for name, figures in result[job].items()
-                if name.startswith("jaxcal")
-            }
     return result
+
+
+def _fields(ratio: dict) -> dict:
+    return {k: v for k, v in ratio.items() if k != "conclusive"}
 
 
 def main():
@@ -576,32 +451,23 @@ def main():
     for label in args.sizes:
         hw, batch = SIZES[label]
         results[label] = bench_size(hw, args.batch or batch, args, torch)
-    print(
-        f"{'size':8} {'job':10} {'contender':18} {'img/s':>8} {'min-max':>13} {'vs torch':>8} "
-        f"{'img/cpu-s':>9}"
-    )
+    print(f"{'size':8} {'job':10} {'contender':18} {'img/s':>8}  vs pytorch (90 %)")
     for label, result in results.items():
         for job in ("train", "inference"):
-            ratios = result[job].get("ratio_vs_pytorch", {})
-            for name, figures in result[job].items():
-                if name == "ratio_vs_pytorch":
-                    continue
-                spread = f"{figures['min']:.2f}-{figures['max']:.2f}"
-                ratio = f"{ratios[name]:.2f}x" if name in ratios else ""
-                print(
-                    f"{label:8} {job:10} {name:18} {figures['median']:8.2f} {spread:>13} "
-                    f"{ratio:>8} {figures['per_cpu_second']:9.2f}"
-                )
+            ratios = {r["numerator"]: r for r in result[job]["ratios"]}
+            for name, median in result[job]["median_images_per_second"].items():
+                ratio = ratios.get(name)
+                text = measure.Ratio(**_fields(ratio)).text() if ratio else ""
+                print(f"{label:8} {job:10} {name:18} {median:8.2f}  {text}")
     figures = {
-        "machine": platform.processor() or platform.machine(),
-        "cpus": os.cpu_count(),
-        "jax": jax.__version__,
-        "torch": None if torch is None else torch.__version__,
+        "environment": measure.environment(),
         "xla_flags": os.environ.get("XLA_FLAGS", ""),
         "variants": {name: JAX_VARIANTS[name] for name in args.variants},
         "results": results,
     }
-    print(json.dumps(figures))
+    if args.label:
+        print(measure.write_record("train", args.label, figures))
+    print(json.dumps(figures, default=str))
 
 
 if __name__ == "__main__":

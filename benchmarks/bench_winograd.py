@@ -1,0 +1,142 @@
+"""Winograd's F(4x4, 3x3) against XLA's convolution, layer by layer, over the sweep's shapes.
+
+Every 3x3 stride-1 backbone convolution of :mod:`bench_sweep`'s networks (ResNet-34 at widths 16
+and 64; its four stages at 1/4 to 1/32 of the input) at batches 1, 8 and 40, two jobs:
+
+- ``inference``: :func:`jaxcal.winograd.winograd_conv3x3` with the kernel transformed beforehand
+  (as a prepared network runs it) against :func:`jaxcal.winograd.xla_conv3x3`;
+- ``train``: the convolution's value and both gradients, :func:`jaxcal.winograd.conv3x3`
+  against XLA's.
+
+Each shape's two contenders are timed side by side by :func:`measure.measure`; the ratio is
+Winograd's throughput over XLA's with its 90 % interval. From the table, per job, the smallest
+block count (:func:`jaxcal.winograd.output_blocks`) at and above which Winograd's algorithm is
+never slower, within the feature range where it wins: the thresholds
+:data:`jaxcal.winograd.MIN_BLOCKS` and :data:`~jaxcal.winograd.MIN_PREPARED_BLOCKS` are these.
+Raw record: ``benchmarks/results/winograd/LABEL.json``, table in ``LABEL.md``.
+
+    python benchmarks/bench_winograd.py --label 2026-12-25
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import bench_sweep  # noqa: E402
+import measure  # noqa: E402
+
+STAGE_STRIDES = (4, 8, 16, 32)
+MIN_CHANNELS = 32  # narrower layers are far outside Winograd's range
+BATCHES = (1, 8, 40)  # the sweep's; 16 lies between 8 and 40 in blocks
+
+
+def layer_shapes() -> list[tuple[int, int, int, int]]:
+    """``(batch, height, width, channels)`` of every distinct backbone 3x3 convolution."""
+    shapes = set()
+    for (h, w), width in bench_sweep.NETWORKS.values():
+        for stage, stride in enumerate(STAGE_STRIDES):
+            channels = width * 2**stage
+            if channels >= MIN_CHANNELS:
+                for batch in BATCHES:
+                    shapes.add((batch, h // stride, w // stride, channels))
+    return sorted(shapes, key=lambda s: (s[3], s[0] * s[1] * s[2]))
+
+
+def contenders(shape, job):
+    import jax
+    import jax.numpy as jnp
+
+    from jaxcal import compilation, winograd
+
+    options = compilation.compiler_options()
+    rng = np.random.default_rng(0)
+    x = jnp.asarray(rng.normal(size=shape).astype(np.float32))
+    kernel = jnp.asarray(rng.normal(size=(3, 3, shape[3], shape[3])).astype(np.float32) * 0.05)
+    if job == "inference":
+        transformed = winograd.transformed_kernel(kernel)
+        fast = jax.jit(winograd.winograd_conv3x3, compiler_options=options)
+        slow = jax.jit(winograd.xla_conv3x3, compiler_options=options)
+        return {
+            "winograd": lambda: jax.block_until_ready(fast(x, kernel, transformed)),
+            "xla": lambda: jax.block_until_ready(slow(x, kernel)),
+        }
+    cotangent = jnp.asarray(rng.normal(size=shape).astype(np.float32))
+
+    def both_gradients(conv):
+        def loss(x, kernel):
+            return jnp.vdot(conv(x, kernel), cotangent)
+
+        return jax.jit(jax.value_and_grad(loss, argnums=(0, 1)), compiler_options=options)
+
+    fast, slow = both_gradients(winograd.conv3x3), both_gradients(winograd.xla_conv3x3)
+    return {
+        "winograd": lambda: jax.block_until_ready(fast(x, kernel)),
+        "xla": lambda: jax.block_until_ready(slow(x, kernel)),
+    }
+
+
+def measure_shape(shape, job, max_seconds) -> dict:
+    from jaxcal import winograd
+
+    record = measure.measure(
+        contenders(shape, job), shape[0], ratios=lambda s: [("winograd", "xla")],
+        min_rounds=4, timing_seconds=0.25, max_seconds=max_seconds,
+    )  # fmt: skip
+    return {"shape": shape, "job": job, "blocks": winograd.output_blocks(shape), **record}
+
+
+def min_blocks(rows, job, low, high) -> int | None:
+    """The smallest measured block count at and above which every shape of ``job`` with
+    ``low``-``high`` channels ran at least as fast through Winograd's algorithm (``None``: no
+    such count)."""
+    rows = [r for r in rows if r["job"] == job and low <= r["shape"][3] <= high]
+    for blocks in sorted({r["blocks"] for r in rows}):
+        if all(r["ratios"][0]["value"] >= 1.0 for r in rows if r["blocks"] >= blocks):
+            return blocks
+    return None
+
+
+def table(rows) -> str:
+    lines = ["| job | batch x H x W x C | blocks | Winograd / XLA (90 %) |", "|---|---|---|---|"]
+    for r in rows:
+        ratio = measure.Ratio(**{k: v for k, v in r["ratios"][0].items() if k != "conclusive"})
+        shape = " x ".join(str(v) for v in r["shape"])
+        lines.append(f"| {r['job']} | {shape} | {r['blocks']} | {ratio.text()} |")
+    return "\n".join(lines)
+
+
+def main(argv=None):
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--label", default=time.strftime("%Y-%m-%d"))
+    parser.add_argument("--jobs", nargs="+", default=["inference", "train"])
+    parser.add_argument("--max-seconds", type=float, default=8.0, help="timing budget per shape")
+    args = parser.parse_args(argv)
+    from jaxcal import allocator, winograd
+
+    allocator.tune()
+    rows = []
+    for job in args.jobs:
+        for shape in layer_shapes():
+            rows.append(measure_shape(shape, job, args.max_seconds))
+            print(table(rows[-1:]).splitlines()[-1], flush=True)
+    ranges = {"inference": winograd.PREPARED_FEATURES, "train": (winograd.MIN_FEATURES,
+              winograd.MAX_FEATURES)}  # fmt: skip
+    chosen = {job: min_blocks(rows, job, *ranges[job]) for job in args.jobs}
+    record = {"environment": measure.environment(), "rows": rows, "min_blocks": chosen,
+              "feature_ranges": ranges}  # fmt: skip
+    path = measure.write_record("winograd", args.label, record)
+    text = f"# Winograd / XLA by layer, {args.label}\n\n{table(rows)}\n\nmin blocks: {chosen}\n"
+    path.with_suffix(".md").write_text(text)
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
