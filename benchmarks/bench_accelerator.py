@@ -17,7 +17,7 @@ GPUs run as TF32 under XLA's default precision, so float32 is held against TF32'
 
 On the CPU (``--hw 64 192 --batch 4 --rounds 1 --steps 1``, about three minutes on two cores) it
 runs the same code, which is how it is checked without a GPU; there the count is of the program
-as the CPU runs it, whose Winograd convolutions (:mod:`jaxcal.winograd`, CPU only) do fewer
+as the CPU runs it, whose Winograd convolutions (:mod:`jaxcal.nn.winograd`, CPU only) do fewer
 multiplications than the network's definition. The last output line is one JSON object.
 """
 
@@ -33,8 +33,8 @@ import jax
 import numpy as np
 from flax import nnx
 
-from jaxcal import train
-from jaxcal.configs import KITTI_HW, PRESETS
+from jaxcal.training import train
+from jaxcal.training.configs import KITTI_HW, PRESETS
 
 # Dense tensor-core TFLOP/s by device kind (jax's ``device_kind``) and compute dtype; float32 is
 # TF32 (NVIDIA's H100 and H200 data sheets; SXM parts, the PCIe H100 lower).
@@ -96,7 +96,7 @@ def paper_config(compute_dtype: str, hw, batch: int):
 
 def source_batch(config, rng: np.random.Generator) -> dict:
     """uint8 KITTI-sized sources with KITTI's intrinsics, one per ``variants`` images."""
-    from jaxcal.synth import kitti_intrinsics
+    from jaxcal.synthesis.synth import kitti_intrinsics
 
     count = config.batch_size // config.variants
     return {

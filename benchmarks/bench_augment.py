@@ -1,4 +1,5 @@
-"""Cost of the photometric augmentation (:func:`jaxcal.augment`) per batch, against the synthesis
+"""Cost of the photometric augmentation (:func:`jaxcal.synthesis.augment`) per batch, against the
+synthesis
 it follows and, with ``--train-step``, the whole training step of the ``cpu`` preset.
 
 Each transform is timed alone at probability 1 (the work a batch does when every image draws
@@ -25,7 +26,7 @@ import jax  # noqa: E402
 import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from jaxcal.augment import AugmentConfig, augment  # noqa: E402
+from jaxcal.synthesis.augment import AugmentConfig, augment  # noqa: E402
 
 TRANSFORMS = (
     "blur",
@@ -76,7 +77,7 @@ def time_augment(config: AugmentConfig, images, rounds: int) -> dict:
 
 
 def time_synthesis(batch: int, out_hw, rounds: int) -> dict:
-    from jaxcal.synth import KITTI_HW, kitti_intrinsics, synthesize
+    from jaxcal.synthesis.synth import KITTI_HW, kitti_intrinsics, synthesize
 
     sources = jnp.asarray(
         np.random.default_rng(0).integers(0, 256, (batch, *KITTI_HW, 3), dtype=np.uint8)
@@ -87,9 +88,9 @@ def time_synthesis(batch: int, out_hw, rounds: int) -> dict:
 
 def time_train_step(rounds: int) -> dict:
     """The cpu preset's jitted step (synthesis, forward, backward, Adam) on random sources."""
-    from jaxcal import train
-    from jaxcal.configs import preset
-    from jaxcal.synth import kitti_intrinsics
+    from jaxcal.synthesis.synth import kitti_intrinsics
+    from jaxcal.training import train
+    from jaxcal.training.configs import preset
 
     config = preset("cpu")
     graphdef, _, state = train.create_train_state(config, key=jax.random.key(0), total_steps=100)

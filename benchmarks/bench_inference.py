@@ -2,7 +2,7 @@
 
 The network is the paper's DeepSup at its input size, 320x960: ResNet-34 (width 64) with the
 principal-point head on ``layer3`` and the focal/distortion head on ``layer4``. The PyTorch twin
-is written here (the backbone from ``jaxcal.torch_convert.torch_resnet34``, the heads below) and
+is written here (the backbone from ``jaxcal.nn.torch_convert.torch_resnet34``, the heads below) and
 receives the Flax model's weights, so both compute the same function; the run checks that their
 outputs agree before timing anything.
 
@@ -35,7 +35,9 @@ from pathlib import Path
 import jax
 import numpy as np
 
-from jaxcal import checkpoints, configs, inference
+from jaxcal.calibration import inference
+from jaxcal.nn import checkpoints
+from jaxcal.training import configs
 
 NET_HW = (320, 960)
 KITTI_HW = (375, 1242)
@@ -85,8 +87,8 @@ def torch_deepsup(flax_state: dict, config: dict):
     import torch
     from torch import nn
 
-    from jaxcal.models import IMAGENET_MEAN, IMAGENET_STD
-    from jaxcal.torch_convert import torch_resnet34
+    from jaxcal.nn.models import IMAGENET_MEAN, IMAGENET_STD
+    from jaxcal.nn.torch_convert import torch_resnet34
 
     ranges = dict(config["ranges"])
 

@@ -7,7 +7,7 @@ calibration, and read through ``FolderSource`` -> ``Batch`` -> ``DataLoader`` ex
 reads a folder or KITTI: decode, crop/resize to the source size (here a no-op: the frames are
 already 375x1242), stack, hand over from the workers.
 
-The consumption rate is measured on this machine with a jitted ``jaxcal.train`` step of the
+The consumption rate is measured on this machine with a jitted ``jaxcal.training.train`` step of the
 chosen preset (``--preset``, default ``cpu``, whose sources are 375x1242 too) on random uint8
 sources, as source images per second (``sources_per_step / step time``). A preset with other
 source sizes (``smoke``) also gets the loader timed at its size, so that the headroom compares
@@ -106,8 +106,8 @@ def step_rate(preset_name: str, steps: int) -> dict:
     """Source images/s consumed by a jitted training step of ``preset_name`` on this machine."""
     import jax
 
-    from jaxcal import train
-    from jaxcal.configs import preset
+    from jaxcal.training import train
+    from jaxcal.training.configs import preset
 
     config = preset(preset_name)
     total_steps = steps + 2

@@ -6,13 +6,14 @@ The job, per size (128x384 and 320x960) in one run:
   that the networks are compared alone; ``--with-synthesis`` times jaxcal's whole step as well);
 - **inference**: forward in eval mode (running statistics), no gradients.
 
-jaxcal: :class:`jaxcal.models.DeepSup` through the functional jit boundary of
-:mod:`jaxcal.train` (state donated). PyTorch: torch's eager CPU kernels (oneDNN), ``channels_last``
-tensors and model, the same layers — :func:`jaxcal.torch_convert.torch_resnet34` plus the
+jaxcal: :class:`jaxcal.nn.models.DeepSup` through the functional jit boundary of
+:mod:`jaxcal.training.train` (state donated). PyTorch: torch's eager CPU kernels (oneDNN),
+``channels_last``
+tensors and model, the same layers — :func:`jaxcal.nn.torch_convert.torch_resnet34` plus the
 position-keeping heads written out below — ``torch.optim.Adam``. Both get every CPU thread.
 
 Variants (``--variants``): ``jaxcal`` (float32 as jaxcal trains: its compiler options,
-:mod:`jaxcal.compilation` -- YNNPACK keeps the reductions, the convolutions run on Eigen -- and
+:mod:`jaxcal.nn.compilation` -- YNNPACK keeps the reductions, the convolutions run on Eigen -- and
 the convolutions' fusion barrier), ``jaxcal-no-barrier``, ``jaxcal-xla-default`` (XLA's
 defaults: YNNPACK takes the convolutions too), ``jaxcal-ynn-off``, ``jaxcal-onednn``,
 ``jaxcal-bf16`` (bf16 compute, float32 parameters); ``--torch-bf16`` adds PyTorch under bf16
@@ -69,7 +70,7 @@ import numpy as np  # noqa: E402
 import optax  # noqa: E402
 from flax import nnx  # noqa: E402
 
-from jaxcal import checkpoints, compilation, models, winograd  # noqa: E402
+from jaxcal.nn import checkpoints, compilation, models, winograd  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 import measure  # noqa: E402
@@ -95,17 +96,17 @@ class Variant(typing.NamedTuple):
     barrier: bool
     # how the inference program's convolutions run: "prepared" through Winograd's algorithm
     # where it applies, the kernels transformed once beforehand as the Predictor does at load
-    # (jaxcal.winograd, jaxcal.models.prepare_for_inference), "per-call" transformed in the
+    # (jaxcal.nn.winograd, jaxcal.nn.models.prepare_for_inference), "per-call" transformed in the
     # program, "off" XLA's (in the training step too)
     conv: str
-    # the training step's: "winograd" where it applies (jaxcal.winograd.conv3x3), "xla" XLA's
+    # the training step's: "winograd" where it applies (jaxcal.nn.winograd.conv3x3), "xla" XLA's
     # forward and backward
     training_conv: str = "winograd"
 
 
 JAX_VARIANTS = {
     # jaxcal as it trains: YNNPACK keeps the reductions, the convolutions go to Eigen, the
-    # concurrency scheduler (jaxcal.compilation), the fusion barrier on.
+    # concurrency scheduler (jaxcal.nn.compilation), the fusion barrier on.
     "jaxcal": Variant("float32", compilation.compiler_options(), True, "prepared"),
     "jaxcal-bf16": Variant("bfloat16", compilation.compiler_options(), True, "prepared"),
     # jaxcal's compiler options without the fusion barrier.
@@ -139,7 +140,7 @@ JAX_VARIANTS = {
         "prepared",
     ),
     "jaxcal-onednn": Variant("float32", _jaxcal_options(xla_cpu_use_onednn=True), True, "prepared"),
-    # as jaxcal, every convolution through XLA's own (jaxcal.winograd off).
+    # as jaxcal, every convolution through XLA's own (jaxcal.nn.winograd off).
     "jaxcal-no-winograd": Variant("float32", compilation.compiler_options(), True, "off"),
     # as jaxcal, the kernels Winograd's algorithm evaluates transformed at every call, and in
     # its per-call range only (MIN_FEATURES-MAX_FEATURES, MIN_BLOCKS).
@@ -255,9 +256,9 @@ def jax_synthesis_step(hw, batch):
     """jaxcal's whole training step (synthesis included) from uint8 KITTI-sized sources."""
     import dataclasses
 
-    from jaxcal import train
-    from jaxcal.configs import PRESETS
-    from jaxcal.synth import kitti_intrinsics
+    from jaxcal.synthesis.synth import kitti_intrinsics
+    from jaxcal.training import train
+    from jaxcal.training.configs import PRESETS
 
     config = dataclasses.replace(PRESETS["paper"], image_hw=hw, batch_size=batch, max_steps=10)
     mesh = train.make_mesh()
@@ -284,7 +285,7 @@ def torch_model(torch, width: int = 64):
     """DeepSup in PyTorch: torchvision's ResNet-34 layout and the same position-keeping heads."""
     from torch import nn
 
-    from jaxcal.torch_convert import torch_resnet34
+    from jaxcal.nn.torch_convert import torch_resnet34
 
     def coordinates(x):
         n, _, h, w = x.shape
@@ -324,7 +325,7 @@ def torch_model(torch, width: int = 64):
         def __init__(self):
             super().__init__()
             self.backbone = torch_resnet34(width)
-            features, hidden = 4 * width, max(2 * width, 8)  # as jaxcal.models.DeepSup's
+            features, hidden = 4 * width, max(2 * width, 8)  # as jaxcal.nn.models.DeepSup's
             self.principal_point_head = Head(4 * width, ("cx", "cy"), features, hidden)
             self.focal_distortion_head = Head(8 * width, ("f", "lam"), features, hidden)
 

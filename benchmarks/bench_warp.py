@@ -49,7 +49,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from jaxcal.synth import kitti_intrinsics, synthesize
+from jaxcal.synthesis.synth import kitti_intrinsics, synthesize
 
 SRC_HW, OUT_HW, BATCH = (375, 1242), (320, 960), 40
 THREADS = 2
@@ -68,7 +68,8 @@ OPENCV_MAX_ABS, OPENCV_MEAN_ABS = 6 / 255, 0.5 / 255
 
 
 def numpy_map(K_src, camera, out_hw):
-    """float32 remap maps for one camera (the same formula as jaxcal.warp.distortion_map)."""
+    """float32 remap maps for one camera (the same formula as
+    jaxcal.geometry.warp.distortion_map)."""
     h, w = out_hw
     f, cx, cy, lam = camera
     focal = f * w

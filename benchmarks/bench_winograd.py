@@ -3,16 +3,16 @@
 Every 3x3 stride-1 backbone convolution of :mod:`bench_sweep`'s networks (ResNet-34 at widths 16
 and 64; its four stages at 1/4 to 1/32 of the input) at batches 1, 8 and 40, two jobs:
 
-- ``inference``: :func:`jaxcal.winograd.winograd_conv3x3` with the kernel transformed beforehand
-  (as a prepared network runs it) against :func:`jaxcal.winograd.xla_conv3x3`;
-- ``train``: the convolution's value and both gradients, :func:`jaxcal.winograd.conv3x3`
+- ``inference``: :func:`jaxcal.nn.winograd.winograd_conv3x3` with the kernel transformed beforehand
+  (as a prepared network runs it) against :func:`jaxcal.nn.winograd.xla_conv3x3`;
+- ``train``: the convolution's value and both gradients, :func:`jaxcal.nn.winograd.conv3x3`
   against XLA's.
 
 Each shape's two contenders are timed side by side by :func:`measure.measure`; the ratio is
 Winograd's throughput over XLA's with its 90 % interval. From the table, per job, the smallest
-block count (:func:`jaxcal.winograd.output_blocks`) at and above which Winograd's algorithm is
+block count (:func:`jaxcal.nn.winograd.output_blocks`) at and above which Winograd's algorithm is
 never slower, within the feature range where it wins: the thresholds
-:data:`jaxcal.winograd.MIN_BLOCKS` and :data:`~jaxcal.winograd.MIN_PREPARED_BLOCKS` are these.
+:data:`jaxcal.nn.winograd.MIN_BLOCKS` and :data:`~jaxcal.nn.winograd.MIN_PREPARED_BLOCKS` are these.
 Raw record: ``benchmarks/results/winograd/LABEL.json``, table in ``LABEL.md``.
 
     python benchmarks/bench_winograd.py --label 2026-12-25
@@ -53,7 +53,7 @@ def contenders(shape, job):
     import jax
     import jax.numpy as jnp
 
-    from jaxcal import compilation, winograd
+    from jaxcal.nn import compilation, winograd
 
     options = compilation.compiler_options()
     rng = np.random.default_rng(0)
@@ -83,7 +83,7 @@ def contenders(shape, job):
 
 
 def measure_shape(shape, job, max_seconds) -> dict:
-    from jaxcal import winograd
+    from jaxcal.nn import winograd
 
     record = measure.measure(
         contenders(shape, job), shape[0], ratios=lambda s: [("winograd", "xla")],
@@ -118,7 +118,8 @@ def main(argv=None):
     parser.add_argument("--jobs", nargs="+", default=["inference", "train"])
     parser.add_argument("--max-seconds", type=float, default=8.0, help="timing budget per shape")
     args = parser.parse_args(argv)
-    from jaxcal import allocator, winograd
+    from jaxcal import allocator
+    from jaxcal.nn import winograd
 
     allocator.tune()
     rows = []

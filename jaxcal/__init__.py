@@ -12,21 +12,21 @@ import importlib
 __version__ = "0.1.0"
 
 _EXPORTS = {
-    "Camera": "jaxcal.camera",
-    "aspect_crop_box": "jaxcal.camera",
-    "distort": "jaxcal.distortion",
-    "undistort": "jaxcal.distortion",
-    "undistort_with_valid": "jaxcal.distortion",
-    "bilinear_sample": "jaxcal.warp",
-    "distort_image": "jaxcal.warp",
-    "undistort_image": "jaxcal.warp",
-    "SynthesisRanges": "jaxcal.synth",
-    "sample_cameras": "jaxcal.synth",
-    "synthesize": "jaxcal.synth",
-    "load_predictor": "jaxcal.inference",
-    "fuse_with_lines": "jaxcal.fusion",
-    "calibrate_video": "jaxcal.video.calibration",
-    "VideoCalibration": "jaxcal.video.calibration",
+    "Camera": "jaxcal.geometry.camera",
+    "aspect_crop_box": "jaxcal.geometry.camera",
+    "distort": "jaxcal.geometry.distortion",
+    "undistort": "jaxcal.geometry.distortion",
+    "undistort_with_valid": "jaxcal.geometry.distortion",
+    "bilinear_sample": "jaxcal.geometry.warp",
+    "distort_image": "jaxcal.geometry.warp",
+    "undistort_image": "jaxcal.geometry.warp",
+    "SynthesisRanges": "jaxcal.synthesis.synth",
+    "sample_cameras": "jaxcal.synthesis.synth",
+    "synthesize": "jaxcal.synthesis.synth",
+    "load_predictor": "jaxcal.calibration.inference",
+    "fuse_with_lines": "jaxcal.calibration.fusion",
+    "calibrate_video": "jaxcal.calibration.video.calibration",
+    "VideoCalibration": "jaxcal.calibration.video.calibration",
 }
 
 __all__ = sorted(_EXPORTS)

@@ -22,8 +22,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from jaxcal.camera import Camera
-from jaxcal.synth import KITTI_HW, kitti_intrinsics
+from jaxcal.geometry.camera import Camera
+from jaxcal.synthesis.synth import KITTI_HW, kitti_intrinsics
 
 ASSETS = Path(__file__).parent / "assets"
 OUT_HW = (320, 960)
@@ -173,7 +173,7 @@ def run(out_dir: Path, variants: int, seed: int) -> dict:
     """Synthesize ``variants`` cameras for the built-in image; write the sheet and the JSON."""
     import jax
 
-    from jaxcal.synth import SynthesisRanges, synthesize
+    from jaxcal.synthesis.synth import SynthesisRanges, synthesize
 
     image, K, description = builtin_image()
     hw = image.shape[:2]
@@ -230,6 +230,66 @@ def run(out_dir: Path, variants: int, seed: int) -> dict:
     return summary
 
 
+# ---- the augmentation's contact sheet (docs/augment.md) ----
+
+
+def _tile(planes_or_image, label: str, *, zoom: int = 1) -> np.ndarray:
+    import cv2
+
+    image = np.asarray(planes_or_image)
+    if image.shape[0] == 3:
+        image = np.moveaxis(image, 0, -1)
+    tile = np.round(np.clip(image, 0.0, 1.0) * 255).astype(np.uint8)
+    if zoom > 1:
+        tile = np.repeat(np.repeat(tile, zoom, axis=0), zoom, axis=1)
+    tile = np.ascontiguousarray(tile)
+    (text_w, text_h), _ = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, 0.42, 1)
+    cv2.rectangle(tile, (0, 0), (text_w + 8, text_h + 8), (0, 0, 0), -1)
+    cv2.putText(
+        tile, label, (4, text_h + 3), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (255, 255, 0), 1, cv2.LINE_AA
+    )
+    return tile
+
+
+def augment_contact_sheet(seed: int = 0, *, hw=(128, 384), columns: int = 3, draws: int = 3):
+    """The built-in calibrated image synthesized to ``columns`` random cameras at ``hw`` (top
+    row), each augmented ``draws`` times with the default config (rows below), then a grid of
+    2x zoomed crops with each transform alone at its strongest default. Returns ``uint8 RGB``."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxcal.synthesis.augment import augment, showcase
+    from jaxcal.synthesis.synth import synthesize
+
+    source, K, _ = builtin_image()
+    key_synth, key_augment = jax.random.split(jax.random.key(seed))
+    images, _ = synthesize(key_synth, source[None], K, hw, variants=columns)
+    rows = [[_tile(image, "synthesized") for image in images]]
+    for draw in range(draws):
+        augmented = augment(jax.random.fold_in(key_augment, draw), images)
+        rows.append([_tile(image, f"augmented, draw {draw + 1}") for image in augmented])
+    top = np.concatenate([np.concatenate(row, axis=1) for row in rows], axis=0)
+    height, width = hw
+    crop_h, crop_w = height // 2, width // 4
+    y0, x0 = height // 4, (width - crop_w) // 2
+    crop = jnp.moveaxis(images[0, y0 : y0 + crop_h, x0 : x0 + crop_w], -1, 0)
+    tiles = [_tile(planes, label, zoom=2) for label, planes in showcase(crop).items()]
+    per_row = top.shape[1] // tiles[0].shape[1]
+    tiles += [np.zeros_like(tiles[0])] * (-len(tiles) % per_row)
+    grid = [np.concatenate(tiles[i : i + per_row], axis=1) for i in range(0, len(tiles), per_row)]
+    grid = np.concatenate(grid, axis=0)
+    grid = np.pad(grid, ((0, 0), (0, top.shape[1] - grid.shape[1]), (0, 0)))
+    return np.concatenate([top, np.full((6, top.shape[1], 3), 255, np.uint8), grid], axis=0)
+
+
+def write_contact_sheet(path: Path, seed: int, hw: tuple[int, int]) -> None:
+    sheet = augment_contact_sheet(seed, hw=hw)
+    bgr = cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR)
+    if not cv2.imwrite(str(path), bgr, [cv2.IMWRITE_PNG_COMPRESSION, 9]):
+        raise OSError(f"{path}: could not write the contact sheet")
+    print(f"wrote {path} ({sheet.shape[1]}x{sheet.shape[0]})")
+
+
 def main(argv=None) -> int:
     from jaxcal import allocator
 
@@ -246,11 +306,20 @@ def main(argv=None) -> int:
     )
     parser.add_argument("--variants", type=int, default=8, help="cameras to draw (default 8)")
     parser.add_argument("--seed", type=int, default=0, help="PRNG seed (default 0)")
+    parser.add_argument(
+        "--augment-sheet", metavar="PNG", type=Path,
+        help="instead: write a before/after contact sheet of the photometric augmentation",
+    )  # fmt: skip
+    parser.add_argument("--hw", type=int, nargs=2, default=(128, 384), metavar=("H", "W"),
+                        help="the contact sheet's image size (default 128 384)")  # fmt: skip
     args = parser.parse_args(argv)
     if args.variants < 1:
         parser.error("--variants must be >= 1")
     try:
-        run(args.out, args.variants, args.seed)
+        if args.augment_sheet is not None:
+            write_contact_sheet(args.augment_sheet, args.seed, tuple(args.hw))
+        else:
+            run(args.out, args.variants, args.seed)
     except (ValueError, OSError) as error:
         print(f"error: {error}", file=sys.stderr)
         return 1

@@ -25,6 +25,20 @@ import numpy as np
 RANGE_TOLERANCE = 1e-3
 
 
+# ---- sizes ---------------------------------------------------------------------------------
+
+
+def check_size(size, name: str = "size") -> tuple[int, int]:
+    """``size`` as ``(height, width)`` positive ints, or a ``ValueError``."""
+    try:
+        height, width = (int(v) for v in size)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be (height, width), got {size!r}") from None
+    if height < 1 or width < 1:
+        raise ValueError(f"{name} must be positive, got {size!r}")
+    return height, width
+
+
 # ---- pixel arrays ----------------------------------------------------------------------------
 
 

@@ -18,7 +18,7 @@ if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
     atexit.register(shutil.rmtree, _cache, ignore_errors=True)
     os.environ["JAX_COMPILATION_CACHE_DIR"] = _cache
     os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0.5")
-    # jaxcal's own command lines point JAX at this variable's folder (jaxcal.calibrate).
+    # jaxcal's own command lines point JAX at this variable's folder (jaxcal.calibration.calibrate).
     os.environ.setdefault("JAXCAL_COMPILATION_CACHE", _cache)
 
 import numpy as np  # noqa: E402

@@ -11,8 +11,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxcal import augment as aug
-from jaxcal.augment import AugmentConfig, augment, augment_image
+from jaxcal.synthesis import augment as aug
+from jaxcal.synthesis.augment import AugmentConfig, augment, augment_image
 
 SHAPE = (4, 16, 24, 3)  # one small batch shape everywhere: compiled once per config
 PROBABILITIES = [f.name for f in dataclasses.fields(AugmentConfig) if f.name.startswith("p_")]

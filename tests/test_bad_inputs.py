@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from test_inference import write_tiny_checkpoint
 
-from jaxcal import calibrate
+from jaxcal.calibration import calibrate
 
 TABLE = Path(__file__).resolve().parents[1] / "docs" / "bad_inputs.md"
 HW = (120, 360)

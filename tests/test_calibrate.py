@@ -9,10 +9,10 @@ import pytest
 from test_inference import write_tiny_checkpoint
 from test_lines import _supersampled_line_image, line_image, manhattan_image
 
-from jaxcal import calibrate, export
-from jaxcal.baselines.lines import lam_from_k_diag
-from jaxcal.camera import Camera
-from jaxcal.warp import distort_image
+from jaxcal.calibration import calibrate, export, lines
+from jaxcal.calibration.lines import lam_from_k_diag
+from jaxcal.geometry.camera import Camera
+from jaxcal.geometry.warp import distort_image
 
 HW = (120, 360)
 
@@ -118,7 +118,7 @@ def test_images_to_json_yaml_and_undistortion_round_trip(tmp_path, capsys, check
 
 
 def test_estimates_are_mirror_averaged_unless_no_mirror(tmp_path, capsys, checkpoint):
-    from jaxcal.inference import load_predictor
+    from jaxcal.calibration.inference import load_predictor
 
     image = _smooth_image(HW, 3)
     _write_png(tmp_path / "a.png", image)
@@ -221,7 +221,7 @@ def test_sequence_lines_take_distortion_and_centre_from_pooled_plumb_lines(
     }
     fit = aggregate["distortion"]
     assert fit["method"] == "lines-frames" and fit["n_frames"] == 5
-    assert fit["n_curves"] >= calibrate.MIN_POOLED_CURVES
+    assert fit["n_curves"] >= lines.MIN_POOLED_CURVES
     assert fit["network"] == {k: network[k] for k in ("cx", "cy", "lam")}
     # The focal length stays the (tiny, untrained) network's; lam is the lines' k in its units.
     assert aggregate["f"] == network["f"]
@@ -236,7 +236,7 @@ def test_sequence_lines_take_distortion_and_centre_from_pooled_plumb_lines(
 
 
 def test_fused_method_fuses_each_image_lam_with_its_plumb_lines(tmp_path, capsys, checkpoint):
-    from jaxcal.fusion import fuse_lam
+    from jaxcal.calibration.fusion import fuse_lam
 
     gray = line_image(HW, 0.8, -0.3, seed=2)
     image = _write_png(tmp_path / "lines.png", np.repeat(gray[..., None], 3, 2))
@@ -306,7 +306,7 @@ def test_sequence_without_straight_curves_keeps_the_per_frame_aggregate(
     assert code == 0, err
     aggregate = export.validate_document(json.loads(out))["aggregate"]
     n_curves = int(aggregate["lines_failed"].split()[0])
-    assert 0 < n_curves < calibrate.MIN_POOLED_CURVES and "distortion" not in aggregate
+    assert 0 < n_curves < lines.MIN_POOLED_CURVES and "distortion" not in aggregate
     code, out, err = _run(capsys, *common, "--quiet", "--sequence-lines")
     assert code == 0, err
     assert json.loads(out)["aggregate"]["distortion"]["n_curves"] == n_curves
@@ -455,7 +455,7 @@ def test_a_reading_at_the_end_of_the_trained_cameras_is_noted(tmp_path, capsys, 
 
 
 def test_an_ensemble_file_calibrates_as_the_average_of_its_members(tmp_path, capsys, checkpoint):
-    from jaxcal.checkpoints import export_ensemble
+    from jaxcal.nn.checkpoints import export_ensemble
 
     other = write_tiny_checkpoint(tmp_path / "other.safetensors", seed=5)
     ensemble = export_ensemble([checkpoint, other], tmp_path / "pair.safetensors", dtype="float32")

@@ -20,8 +20,8 @@ from test_lines import line_image
 
 from experiments.calibration import data, metrics, networks
 from experiments.calibration import run as calibration
-from jaxcal.camera import Camera
 from jaxcal.data import kitti
+from jaxcal.geometry.camera import Camera
 
 SOURCE_HW = (94, 310)
 SOURCE_F = 0.3  # wide enough for the paper's ranges at the output size below
@@ -166,7 +166,7 @@ def test_street_views_at_the_source_focal(tmp_path):
     """``source_focal`` renders the test views with that lens: the synthetic images are warps of
     the street view rendered with ``centred_intrinsics(source_hw, source_focal)``."""
     from jaxcal.data.streets import StreetsSource
-    from jaxcal.synth import centred_intrinsics
+    from jaxcal.synthesis.synth import centred_intrinsics
 
     K = centred_intrinsics(SOURCE_HW, SOURCE_F)
     test_set = data.synthetic_test_set(
@@ -193,7 +193,7 @@ def test_hand_held_views_are_warps_of_the_hand_held_street_view(tmp_path):
     warps of ``StreetsSource(render_options={"viewpoint": "handheld"})``'s view, cached apart
     from the driving views."""
     from jaxcal.data.streets import StreetsSource
-    from jaxcal.synth import centred_intrinsics
+    from jaxcal.synthesis.synth import centred_intrinsics
 
     K = centred_intrinsics(SOURCE_HW, SOURCE_F)
     options = dict(n_scenes=1, views_per_scene=1, variants=2, out_hw=OUT_HW, source_hw=SOURCE_HW)

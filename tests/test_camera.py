@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxcal.camera import Camera, aspect_crop_box
+from jaxcal.geometry.camera import Camera, aspect_crop_box
 
 KITTI_HW = (375, 1242)
 # KITTI Raw 2011_09_26, camera 00 before rectification (calib_cam_to_cam.txt).

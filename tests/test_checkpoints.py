@@ -15,8 +15,8 @@ import optax
 import pytest
 from flax import nnx
 
-from jaxcal import checkpoints
-from jaxcal.configs import TrainConfig
+from jaxcal.nn import checkpoints
+from jaxcal.training.configs import TrainConfig
 
 CONFIG = TrainConfig(
     model="deepsup", width=4, head_features=8, stage_sizes=(1, 1, 1, 1), image_hw=(32, 96)

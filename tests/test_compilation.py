@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-from jaxcal import compilation
+from jaxcal.nn import compilation
 
 
 def conv(x, w):

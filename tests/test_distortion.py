@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxcal.distortion import (
+from jaxcal.geometry.distortion import (
     distort,
     max_valid_undistorted_radius,
     undistort,

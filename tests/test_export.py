@@ -8,9 +8,9 @@ import cv2
 import numpy as np
 import pytest
 
-from jaxcal import export
-from jaxcal.camera import Camera
+from jaxcal.calibration import export
 from jaxcal.data.folder import read_opencv_matrices
+from jaxcal.geometry.camera import Camera
 
 HW = (375, 1242)
 CAMERA = Camera(0.58, 0.49, 0.46, -0.39)

@@ -14,7 +14,9 @@ import cv2
 import numpy as np
 import pytest
 
-from jaxcal import calibrate, checkpoints, validation
+from jaxcal import validation
+from jaxcal.calibration import calibrate
+from jaxcal.nn import checkpoints
 
 POLL_TIMEOUT_S = 60
 
@@ -98,7 +100,7 @@ def test_killed_writer_leaves_complete_images_and_ignored_temporaries(tmp_path):
     assert found == images
 
 
-# Saves a small state at steps 0, 1, 2, ... as training does (jaxcal.checkpoints.save), forever.
+# Saves a small state at steps 0, 1, 2, ... as training does (jaxcal.nn.checkpoints.save), forever.
 SAVING_FOREVER = textwrap.dedent(
     """
     import sys

@@ -7,9 +7,9 @@ import cv2
 import numpy as np
 import pytest
 
-from jaxcal.camera import Camera
 from jaxcal.data.folder import FolderSource
 from jaxcal.data.images import fit_to_size, write_png
+from jaxcal.geometry.camera import Camera
 
 K_KITTI = np.array([[721.5377, 0.0, 609.5593], [0.0, 721.5377, 172.854], [0.0, 0.0, 1.0]])
 
@@ -114,7 +114,8 @@ def test_images_of_another_aspect_are_cropped_and_resized_with_K(tmp_path):
     write_opencv_yaml(tmp_path / "calibration.yaml", K, np.zeros(5), (480, 640))
     element = FolderSource(tmp_path, size=(100, 300))[0]
     assert element["image"].shape == (100, 300, 3)
-    # Reference: the same crop + resize through jaxcal.camera.Camera (a square-pixel model).
+    # Reference: the same crop + resize through jaxcal.geometry.camera.Camera (a square-pixel
+    # model).
     reference = Camera.from_K(K, (480, 640)).to_network((480, 640), (100, 300)).K((100, 300))
     np.testing.assert_allclose(element["K"], np.asarray(reference), rtol=2e-3)
     # The ramp's value at a pixel tells where it came from: x' = (x - x0 + 0.5) s - 0.5.

@@ -1,4 +1,5 @@
-"""The network's lam fused with one view's plumb lines (jaxcal.fusion), and the fit of the
+"""The network's lam fused with one view's plumb lines (jaxcal.calibration.fusion), and the fit of
+the
 spreads that weigh them (experiments.calibration.fusion)."""
 
 import math
@@ -9,7 +10,7 @@ from test_lines import line_image, manhattan_image
 
 import jaxcal
 from experiments.calibration import fusion as fusion_experiment
-from jaxcal import fusion
+from jaxcal.calibration import fusion
 
 
 def test_equal_spreads_give_the_geometric_mean():
@@ -177,11 +178,11 @@ def test_spread_experiment_end_to_end_on_line_images(tmp_path):
     np.testing.assert_allclose(views["network_log_error"], expected)
     assert results["network_spread"] == pytest.approx(np.median(expected))
     assert [row["views"] for row in results["lines_law"]["bins"]] == [3, 3]
-    assert "jaxcal.fusion table" in fusion_experiment.markdown(results)
+    assert "jaxcal.calibration.fusion table" in fusion_experiment.markdown(results)
 
 
 def test_a_network_spread_weighs_the_lines_by_the_image():
-    from jaxcal.fusion import NETWORK_LOG_SPREAD, lines_weight, network_log_spread
+    from jaxcal.calibration.fusion import NETWORK_LOG_SPREAD, lines_weight, network_log_spread
 
     # The Laplace scale's median absolute error, relative to lam.
     assert network_log_spread(-0.4, 0.1) == pytest.approx(0.1 * math.log(2) / 0.4)
@@ -200,7 +201,7 @@ def _fused(lam, network_lam, lines_lam, n_curves):
 
 
 def test_evidence_warnings_name_each_disagreement_and_are_silent_otherwise():
-    from jaxcal.fusion import evidence_warnings
+    from jaxcal.calibration.fusion import evidence_warnings
 
     assert evidence_warnings(_fused(-0.4, -0.45, -0.35, 60)) == []
     (against,) = evidence_warnings(_fused(-0.4, -0.4, 0.2, 95))
@@ -212,7 +213,7 @@ def test_evidence_warnings_name_each_disagreement_and_are_silent_otherwise():
 
 
 def test_a_record_with_warnings_is_a_valid_document():
-    from jaxcal import calibrate, export
+    from jaxcal.calibration import calibrate, export
 
     record = {
         "path": "a.png",

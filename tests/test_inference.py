@@ -9,8 +9,11 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxcal import checkpoints, configs, inference, resolution
-from jaxcal.camera import aspect_crop_box
+from jaxcal.calibration import inference
+from jaxcal.geometry.camera import aspect_crop_box
+from jaxcal.nn import checkpoints
+from jaxcal.synthesis import resolution
+from jaxcal.training import configs
 
 NET_HW = (64, 192)  # the smoke preset's network input
 
@@ -46,7 +49,8 @@ def tiny_model(seed: int = 0):
 
 def write_tiny_checkpoint(path, seed: int = 0, **config_changes):
     """An exported ``.safetensors`` model file of :func:`tiny_model`, in the checkpoint format
-    ``jaxcal.checkpoints`` reads (float32), its config's fields replaced by ``config_changes``."""
+    ``jaxcal.nn.checkpoints`` reads (float32), its config's fields replaced by
+    ``config_changes``."""
     from safetensors.numpy import save_file
 
     _, state, config = tiny_model_state(seed)
@@ -234,7 +238,7 @@ def test_huber_location_resists_outliers_and_equals_the_mean_on_clean_data():
 
 
 def _records(values, hw=(375, 1242)):
-    from jaxcal.export import calibration_record
+    from jaxcal.calibration.export import calibration_record
 
     return [calibration_record(hw, f=f, cx=0.5, cy=0.5, lam=lam) for f, lam in values]
 
@@ -265,7 +269,8 @@ def test_aggregate_keeps_unknowns_unknown_and_rejects_mixed_sizes():
 
 def test_a_network_trained_on_blurred_inputs_sees_every_input_blurred_as_in_training():
     # An image at the network's own size is not resized (magnification 1): the predictor must
-    # see exactly what jaxcal.resolution.blur_to makes of it, and a checkpoint from before the
+    # see exactly what jaxcal.synthesis.resolution.blur_to makes of it, and a checkpoint from
+    # before the
     # option (no input_blur in its config) blurs nothing.
     model, config = tiny_model()
     assert "input_blur" not in config or config["input_blur"] == 0.0
@@ -328,7 +333,7 @@ def test_ensemble_members_must_share_an_aspect():
 
 
 def test_weighted_median_matches_numpy_for_equal_weights_and_follows_weights():
-    from jaxcal.inference import weighted_median
+    from jaxcal.calibration.inference import weighted_median
 
     rng = np.random.default_rng(0)
     for n in (1, 2, 5, 8):
@@ -339,8 +344,8 @@ def test_weighted_median_matches_numpy_for_equal_weights_and_follows_weights():
 
 
 def test_sequence_aggregate_weighs_frames_by_their_spreads():
-    from jaxcal.export import calibration_record
-    from jaxcal.inference import aggregate_records
+    from jaxcal.calibration.export import calibration_record
+    from jaxcal.calibration.inference import aggregate_records
 
     def frame(f, std_f):
         record = calibration_record((100, 300), f=f, cx=0.5, cy=0.5, lam=-0.2)

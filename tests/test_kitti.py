@@ -255,7 +255,7 @@ def test_K_is_P_rect_at_the_calibration_size(tree):
 
 
 def test_K_follows_images_stored_at_another_size(tree):
-    from jaxcal.camera import Camera
+    from jaxcal.geometry.camera import Camera
 
     # Drive 0001's frames are 1242x375 shrunk by 3: P_rect scales with the pixel-centre rule.
     source = quiet(kitti.KittiSource, tree, split="train", size=(125, 414))

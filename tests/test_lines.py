@@ -1,6 +1,7 @@
 """The plumb-line baseline on synthetic images with straight lines distorted by a known camera.
 
-The images are made here with numpy and ``cv2.remap``, independently of ``jaxcal.warp``: lines
+The images are made here with numpy and ``cv2.remap``, independently of ``jaxcal.geometry.warp``:
+lines
 and rectangles drawn (antialiased) on a pinhole canvas, then pulled through the division model
 of the test camera (output pixel -> ``s_d`` -> ``s_u = s_d / (1 + lam |s_d|^2)`` -> canvas)."""
 
@@ -10,7 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
-from jaxcal.baselines import lines
+from jaxcal.calibration import lines
 
 
 def _pull_through_division_model(hw, f, lam, centre, draw):
@@ -115,7 +116,7 @@ def test_without_a_focal_length_lambda_is_unknown_but_k_diag_is_not():
 
 
 def test_undistorted_image_is_straight():
-    from jaxcal.warp import undistort_image
+    from jaxcal.geometry.warp import undistort_image
 
     hw, f, lam = (480, 640), 0.9, -0.35
     image = line_image(hw, f, lam, seed=4)

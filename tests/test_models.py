@@ -9,7 +9,7 @@ import optax
 import pytest
 from flax import nnx
 
-from jaxcal import models
+from jaxcal.nn import models
 
 # torchvision's resnet34 has 21,797,672 parameters; its fc layer (512 x 1000 + 1000) is not ours.
 TORCHVISION_RESNET34_WITHOUT_FC = 21_797_672 - 513_000

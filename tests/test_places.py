@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from experiments.calibration import kapture, places
-from jaxcal.camera import Camera
 from jaxcal.data.folder import FolderSource
+from jaxcal.geometry.camera import Camera
 
 HW = (48, 64)
 # One camera line per place, each in another of kapture's models.

@@ -1,15 +1,18 @@
-"""jaxcal.resolution: every network input blurred to one sharpness, in training and inference."""
+"""jaxcal.synthesis.resolution: every network input blurred to one sharpness, in training and
+inference."""
 
 import cv2
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxcal import inference, resolution, train
-from jaxcal.camera import Camera
-from jaxcal.configs import TrainConfig
-from jaxcal.synth import box_downsample, centred_intrinsics
-from jaxcal.warp import distortion_map, sample_image_stack
+from jaxcal.calibration import inference
+from jaxcal.geometry.camera import Camera
+from jaxcal.geometry.warp import distortion_map, sample_image_stack
+from jaxcal.synthesis import resolution
+from jaxcal.synthesis.synth import box_downsample, centred_intrinsics
+from jaxcal.training import train
+from jaxcal.training.configs import TrainConfig
 
 NET_HW = (64, 192)
 
@@ -33,7 +36,8 @@ def area_edge(hw, x_edge: float) -> np.ndarray:
 
 def synthesized_edge(f: float, source_hw=(400, 1040), source_focal=0.35, supersample=3):
     """The edge source warped to a pinhole camera of focal length ``f`` at the network's size
-    (as jaxcal.synth.synthesize does for a drawn camera): ``(1, h, w, 3)`` and the source K."""
+    (as jaxcal.synthesis.synth.synthesize does for a drawn camera): ``(1, h, w, 3)`` and the source
+    K."""
     K = centred_intrinsics(source_hw, source_focal)
     source = area_edge(source_hw, source_hw[1] / 2 - 0.5 + 0.3)
     warp_hw = (NET_HW[0] * supersample, NET_HW[1] * supersample)

@@ -9,8 +9,8 @@ import pytest
 from safetensors import safe_open
 
 import jaxcal
-from jaxcal import inference
-from jaxcal.checkpoints import export_safetensors, load_model_for_inference
+from jaxcal.calibration import inference
+from jaxcal.nn.checkpoints import export_safetensors, load_model_for_inference
 
 SHIPPED = inference.DEFAULT_CHECKPOINT
 EXAMPLE = SHIPPED.parent / "example_drive.jpg"
@@ -73,7 +73,7 @@ ACCURACY_BOUNDS = {"f": 0.11, "lam": 0.44}
 # views compiles the renderer for minutes on two cores. (The OpenCV-drawn street of jaxcal.demo
 # is no substitute: the shipped model reads f 0.7 on every warp of it.)
 ACCURACY_SET = {"key": 41, "variants": 16, "source_hw": (188, 620), "supersample": 3}
-RELATIVE_ERROR_FLOOR = 1e-3  # lam near 0 (jaxcal.train's validation uses the same floor)
+RELATIVE_ERROR_FLOOR = 1e-3  # lam near 0 (jaxcal.training.train's validation uses the same floor)
 
 
 def accuracy_set(net_hw):
@@ -92,8 +92,8 @@ def _example_K():
     meta = EXAMPLE.with_name("example.json")
     if meta.exists():
         return json.loads(meta.read_text())["K"]
-    from jaxcal.camera import Camera
-    from jaxcal.synth import KITTI_HW, kitti_intrinsics
+    from jaxcal.geometry.camera import Camera
+    from jaxcal.synthesis.synth import KITTI_HW, kitti_intrinsics
 
     return Camera.from_K(kitti_intrinsics(), KITTI_HW).K(KITTI_HW)
 
@@ -111,7 +111,7 @@ def median_errors(predictor, images, cameras) -> dict:
 
 def untrained_predictor(shipped):
     """A freshly initialised network of the shipped one's architecture, as a predictor."""
-    from jaxcal.checkpoints import create_model_from_config
+    from jaxcal.nn.checkpoints import create_model_from_config
 
     model = create_model_from_config(shipped.config)
     model.eval()

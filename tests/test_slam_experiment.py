@@ -33,10 +33,10 @@ from experiments.slam import (  # noqa: E402
     video_calibration,
 )
 from experiments.slam import run as slam  # noqa: E402
-from jaxcal.baselines.lines import lam_from_k_diag  # noqa: E402
-from jaxcal.camera import Camera  # noqa: E402
-from jaxcal.distortion import distort  # noqa: E402
-from jaxcal.warp import distort_image  # noqa: E402
+from jaxcal.calibration.lines import lam_from_k_diag  # noqa: E402
+from jaxcal.geometry.camera import Camera  # noqa: E402
+from jaxcal.geometry.distortion import distort  # noqa: E402
+from jaxcal.geometry.warp import distort_image  # noqa: E402
 
 # ---- a stand-in renderer ---------------------------------------------------------------------
 

@@ -8,9 +8,10 @@ import pytest
 from flax import nnx
 
 from experiments.calibration import spreads
-from jaxcal import Camera, checkpoints
-from jaxcal.configs import TrainConfig
-from jaxcal.inference import Predictor, load_predictor, predict_cameras
+from jaxcal import Camera
+from jaxcal.calibration.inference import Predictor, load_predictor, predict_cameras
+from jaxcal.nn import checkpoints
+from jaxcal.training.configs import TrainConfig
 
 CONFIG = TrainConfig(
     width=4, head_features=8, stage_sizes=(1, 1, 1, 1), image_hw=(32, 96), spread=True
@@ -38,7 +39,7 @@ def test_spreads_map_to_the_image_as_the_values_do():
     camera, spread = predict_cameras(graphdef, state, images, (32, 96))
     assert spread is not None
     model = nnx.merge(graphdef, state)
-    from jaxcal.inference import network_input
+    from jaxcal.calibration.inference import network_input
 
     raw = model(network_input(images, (32, 96)), train=False)
     at_network = Camera(*(raw[n] for n in ("f", "cx", "cy", "lam")))
@@ -112,7 +113,7 @@ def test_reliable_images_are_those_with_a_narrow_f_interval():
 def test_calibrate_shows_and_writes_the_spreads_and_flags_a_wide_one(model_file, tmp_path, capsys):
     import cv2
 
-    from jaxcal import calibrate, export
+    from jaxcal.calibration import calibrate, export
 
     rng = np.random.default_rng(0)
     coarse = rng.uniform(0, 255, (12, 36, 3)).astype(np.float32)

@@ -152,8 +152,8 @@ def test_real_renderer_at_a_tiny_size(tmp_path):
 def test_pool_cli_renders_the_pool_that_training_reads(renderer, tmp_path):
     # python -m jaxcal.data.streets with --focal and --render-scale fills the very pool that
     # python -m jaxcal.train --source-focal --source-render-scale then reads without rendering.
-    from jaxcal import train
     from jaxcal.data import streets
+    from jaxcal.training import train
 
     cli = ["--cache", str(tmp_path), "--split", "test", "--size", "12", "36", "--scenes", "2"]
     assert streets.main([*cli, "--views", "1", "--focal", "0.35", "--render-scale", "2"]) == 0

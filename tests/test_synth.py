@@ -10,9 +10,10 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxcal.camera import Camera
-from jaxcal.distortion import distort
-from jaxcal.synth import (
+from jaxcal.geometry.camera import Camera
+from jaxcal.geometry.distortion import distort
+from jaxcal.geometry.warp import distortion_map
+from jaxcal.synthesis.synth import (
     KITTI_HW,
     SynthesisRanges,
     kitti_intrinsics,
@@ -24,7 +25,6 @@ from jaxcal.synth import (
     sample_cameras,
     synthesize,
 )
-from jaxcal.warp import distortion_map
 
 # A KITTI-like source at a fifth of the size: same field of view, tiny arrays.
 SRC_HW, OUT_HW = (75, 248), (32, 96)
@@ -386,7 +386,7 @@ def test_drawn_street_image_is_calibrated_by_its_K():
 
 
 def test_cli_reports_which_label_each_draw_keeps_uniform(capsys):
-    from jaxcal import synth
+    from jaxcal.synthesis import synth
 
     source = ["--source", "400", "1040", "0.35", "--out-hw", "64", "192", "--n", "20000"]
     ks = {}

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from jaxcal import models, torch_convert
+from jaxcal.nn import models, torch_convert
 
 torch = pytest.importorskip("torch")
 

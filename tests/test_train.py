@@ -16,10 +16,12 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxcal import checkpoints, resolution, train
-from jaxcal.augment import AugmentConfig
-from jaxcal.configs import TrainConfig, config_from_dict, with_focal_range
-from jaxcal.synth import centred_intrinsics
+from jaxcal.nn import checkpoints
+from jaxcal.synthesis import resolution
+from jaxcal.synthesis.augment import AugmentConfig
+from jaxcal.synthesis.synth import centred_intrinsics
+from jaxcal.training import train
+from jaxcal.training.configs import TrainConfig, config_from_dict, with_focal_range
 
 # A tiny network (ResNet-34's layout at width 4, one block per stage) on 32x96 inputs: the
 # training machinery compiles in seconds.
@@ -260,7 +262,7 @@ def test_torchvision_init_loads_the_backbone(tmp_path):
     torch = pytest.importorskip("torch")
     from safetensors.torch import save_file
 
-    from jaxcal import torch_convert
+    from jaxcal.nn import torch_convert
 
     torch.manual_seed(0)
     state_dict = torch_convert.torch_resnet34(4).state_dict()
@@ -420,7 +422,10 @@ def test_help_and_argument_parsing_import_no_jax():
 
 
 def test_parser_choices_are_the_library_names():
-    from jaxcal import configs, models, synth, train_cli
+    from jaxcal.nn import models
+    from jaxcal.synthesis import synth
+    from jaxcal.training import cli as train_cli
+    from jaxcal.training import configs
 
     assert sorted(train_cli.PRESET_NAMES) == sorted(configs.PRESETS)
     assert train_cli.DISTORTION_TARGETS == models.DISTORTION_TARGETS
@@ -628,7 +633,8 @@ def test_input_blur_flag_blurs_the_training_images_and_survives_resume(tmp_path)
     assert train.resolve_config(train.parse_args(["--resume"]), tmp_path).input_blur == 1.0
     with pytest.raises(ValueError, match="input_blur must be in"):
         train.resolve_config(train.parse_args(["--input-blur", "4"]), tmp_path)
-    # The training images are the unblurred ones through jaxcal.resolution.blur_to, each at its
+    # The training images are the unblurred ones through jaxcal.synthesis.resolution.blur_to, each
+    # at its
     # own magnification (f over its source's focal length).
     rng = np.random.default_rng(0)
     hw = config.source_hw

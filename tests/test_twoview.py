@@ -1,6 +1,7 @@
 """Two-view radial geometry: the 9-point solver, the Sampson error, RANSAC, pose, Eq. 2.
 
-Scenes are built here with their own numpy division model (independent of jaxcal.twoview) for a
+Scenes are built here with their own numpy division model (independent of jaxcal.geometry.twoview)
+for a
 KITTI-like camera: 1242x375 pixels, f = 721.5 px, so 0.5 px of noise is 0.5 px of a real image.
 """
 
@@ -8,7 +9,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from jaxcal import twoview
+from jaxcal.geometry import twoview
 
 HW = (375, 1242)
 F_PX = 721.5

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from experiments.calibration import kapture, utbm
-from jaxcal.camera import Camera
 from jaxcal.data.folder import FolderSource
+from jaxcal.geometry.camera import Camera
 
 HW = (48, 64)
 SAMPLE = "kapture-0.0/samples/utbm/2018-07-13-15-17-20_1_first10_bb2_kapture/sensors"

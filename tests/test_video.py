@@ -1,4 +1,4 @@
-"""``jaxcal.video``: a video's camera refined by pycolmap where its motion allows it.
+"""``jaxcal.calibration.video``: a video's camera refined by pycolmap where its motion allows it.
 
 The drives are the SLAM tests' numpy stand-in renderer (textured boxes along a street, ray cast
 exactly for a pinhole ``K``) warped into a distorted camera: one with a 60 degree turn, one
@@ -21,10 +21,14 @@ from test_inference import write_tiny_checkpoint  # noqa: E402
 from test_slam_experiment import render_stand_in  # noqa: E402
 
 from experiments.slam import sequence  # noqa: E402
-from jaxcal import calibrate  # noqa: E402
-from jaxcal.camera import Camera  # noqa: E402
-from jaxcal.video import calibrate_video, motion  # noqa: E402
-from jaxcal.video.calibration import MIN_REGISTERED_FRACTION, VideoCalibration, check_frames  # noqa: E402
+from jaxcal.calibration import calibrate  # noqa: E402
+from jaxcal.calibration.video import calibrate_video, motion  # noqa: E402
+from jaxcal.calibration.video.calibration import (  # noqa: E402
+    MIN_REGISTERED_FRACTION,
+    VideoCalibration,
+    check_frames,
+)
+from jaxcal.geometry.camera import Camera  # noqa: E402
 
 pytest.importorskip("pycolmap")
 

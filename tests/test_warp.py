@@ -6,8 +6,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from jaxcal.camera import Camera
-from jaxcal.warp import (
+from jaxcal.geometry.camera import Camera
+from jaxcal.geometry.warp import (
     bilinear_sample,
     distort_image,
     distortion_map,

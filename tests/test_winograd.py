@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from jaxcal import models, winograd
+from jaxcal.nn import models, winograd
 
 
 def _direct_numpy(x: np.ndarray, kernel: np.ndarray) -> np.ndarray:

@@ -151,7 +151,7 @@ def division_reprojection(params: np.ndarray, n_views: int) -> np.ndarray:
     ``params = (f_px, cx_px, cy_px, lam, rvecs (n_views x 3), tvecs (n_views x 3))``."""
     import cv2
 
-    from jaxcal.twoview import distort_points
+    from jaxcal.geometry.twoview import distort_points
 
     f_px, cx_px, cy_px, lam = params[:4]
     rvecs = params[4 : 4 + 3 * n_views].reshape(n_views, 3)
@@ -172,7 +172,7 @@ def division_calibration(opencv: dict) -> tuple:
     with ``lam`` fitted to its distortion (:meth:`jaxcal.Camera.from_opencv`)."""
     from scipy.optimize import least_squares
 
-    from jaxcal.camera import Camera
+    from jaxcal.geometry.camera import Camera
 
     hw, observed = opencv["hw"], np.stack(opencv["corners"])
     start = Camera.from_opencv(opencv["K"], opencv["dist"], hw)

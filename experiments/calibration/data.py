@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxcal.camera import PARAMETER_NAMES, Camera
+from jaxcal.geometry.camera import PARAMETER_NAMES, Camera
 
 
 @dataclasses.dataclass(frozen=True)
@@ -93,13 +93,13 @@ def synthetic_test_set(
     camera takes them (``jaxcal.scenes.VIEWPOINTS``) instead of a dash camera."""
     import jax
 
-    from jaxcal.synth import SynthesisRanges, synthesize
+    from jaxcal.synthesis.synth import SynthesisRanges, synthesize
 
     ranges = SynthesisRanges() if focal_range is None else SynthesisRanges(f=tuple(focal_range))
 
     if source is None:
         from jaxcal.data import make_source
-        from jaxcal.synth import centred_intrinsics
+        from jaxcal.synthesis.synth import centred_intrinsics
 
         spec = "streets" if cache_dir is None else f"streets:{cache_dir}"
         options = {} if source_focal is None else {"K": centred_intrinsics(source_hw, source_focal)}

@@ -1,5 +1,5 @@
 """``python -m experiments.calibration.fusion``: the spreads that weigh the network's ``lam``
-against one view's plumb lines (:mod:`jaxcal.fusion`).
+against one view's plumb lines (:mod:`jaxcal.calibration.fusion`).
 
 On synthetic views of the **validation** street scenes (never trained on, and apart from the
 test split the fused method is judged on), made as the test set is (KITTI-like sources,
@@ -10,9 +10,10 @@ network's principal point, in units of its ``f``) against the truth, as ``|log(l
 - the lines' spread as a function of ``n_curves``: the views binned by their number of straight
   curves (equal counts), the median in each bin (a pincushion or straight reading of a barrel
   view counts as infinitely wrong), made non-increasing in ``n_curves`` (:func:`spread_table`);
-  :mod:`jaxcal.fusion` interpolates it between the bins' mean ``n_curves``.
+  :mod:`jaxcal.calibration.fusion` interpolates it between the bins' mean ``n_curves``.
 
-Writes ``results.json`` and ``table.md`` to ``--out``; the constants of :mod:`jaxcal.fusion` are
+Writes ``results.json`` and ``table.md`` to ``--out``; the constants of
+:mod:`jaxcal.calibration.fusion` are
 the rounded fit of the shipped model's run.
 """
 
@@ -86,7 +87,7 @@ def spread_table(n_curves: np.ndarray, errors: np.ndarray, bins: int) -> dict:
 def measure(predictor, test_set) -> dict:
     """Per-view network and lines ``lam`` on ``test_set`` and their log errors."""
     from experiments.calibration.networks import predict_parameters
-    from jaxcal.fusion import fuse_with_lines
+    from jaxcal.calibration.fusion import fuse_with_lines
 
     predictions = predict_parameters(predictor, test_set.images)
     fused = [fuse_with_lines(test_set.images[i], *predictions[i]) for i in range(len(predictions))]
@@ -132,7 +133,7 @@ def markdown(results: dict) -> str:
             f"{row['median_log_error']:.3f} | {row['spread']:.3f} |"
         )
     table = ", ".join(f"({n:.1f}, {spread:.3f})" for n, spread in law["table"])
-    lines += ["", f"jaxcal.fusion table: ({table})", ""]
+    lines += ["", f"jaxcal.calibration.fusion table: ({table})", ""]
     return "\n".join(lines)
 
 
@@ -151,7 +152,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     import jaxcal
     from experiments.calibration import data
-    from jaxcal.train import streets_cache_dir
+    from jaxcal.training.train import streets_cache_dir
 
     def compute() -> dict:
         hw = ((160, 480), (188, 621)) if args.quick else ((320, 960), (375, 1242))

@@ -113,7 +113,7 @@ def recorded_image(
 
 def division_fit(calibration: dict):
     """The division camera fitted to an OpenCV calibration (:meth:`Camera.from_opencv`)."""
-    from jaxcal.camera import Camera
+    from jaxcal.geometry.camera import Camera
 
     return Camera.from_opencv(calibration["K"], calibration["dist"], calibration["hw"])
 
@@ -131,7 +131,7 @@ def division_disagreement(calibration: dict, camera) -> tuple[float, float]:
     division ``camera`` images the ray that the OpenCV ``calibration`` assigns to it."""
     import cv2
 
-    from jaxcal.twoview import distort_points
+    from jaxcal.geometry.twoview import distort_points
 
     hw = calibration["hw"]
     xy = pixel_lattice(hw)

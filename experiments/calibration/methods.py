@@ -1,18 +1,19 @@
 """The calibration methods compared: the two networks and the hand-crafted baseline.
 
-'HandCrafted+OVP' (the paper's baseline, :func:`jaxcal.baselines.lines.estimate_lambda` with
+'HandCrafted+OVP' (the paper's baseline, :func:`jaxcal.calibration.lines.estimate_lambda` with
 ``vanishing_points=True``): plumb lines give the distortion in image units, two orthogonal
 vanishing points the focal length, and with it ``lam``; the principal point is the image centre
 (not estimated). An image without enough curves, or without a pair of orthogonal vanishing
 points, has no ``f`` and no ``lam`` (``NaN``).
 
 'DeepSup + plumb lines' is DeepSup's camera fused with the view's straight lines
-(:func:`jaxcal.fusion.fuse_with_lines`, ``python -m jaxcal.calibrate --method fused``): ``lam``
+(:func:`jaxcal.calibration.fusion.fuse_with_lines`, ``python -m jaxcal.calibrate --method fused``):
+``lam``
 with the plumb lines, ``f`` replaced by a trusted pair of orthogonal vanishing points' where the
 view has one; the principal point stays the network's.
 
 'Constant' is the floor every method must beat: the centre of each synthesis range for every
-image, which is also what an untrained network predicts (``jaxcal.models``).
+image, which is also what an untrained network predicts (``jaxcal.nn.models``).
 """
 
 from __future__ import annotations
@@ -33,8 +34,8 @@ LABELS = MODEL_LABELS | {
 
 def constant_parameters(n_images: int) -> np.ndarray:
     """``(n_images, 4)``: the centres of the paper's ranges of ``(f, cx, cy, lam)``."""
-    from jaxcal.camera import PARAMETER_NAMES
-    from jaxcal.configs import PAPER_RANGES
+    from jaxcal.geometry.camera import PARAMETER_NAMES
+    from jaxcal.training.configs import PAPER_RANGES
 
     centres = {name: 0.5 * (low + high) for name, (low, high) in PAPER_RANGES}
     return np.tile([centres[n] for n in PARAMETER_NAMES], (n_images, 1))
@@ -42,7 +43,7 @@ def constant_parameters(n_images: int) -> np.ndarray:
 
 def handcrafted_parameters(images) -> tuple[np.ndarray, dict]:
     """``(predictions (N, 4) with NaN where unknown, counts)`` of the plumb-line estimator."""
-    from jaxcal.baselines.lines import estimate_lambda
+    from jaxcal.calibration.lines import estimate_lambda
 
     rows, no_curves, no_focal = [], 0, 0
     for i in range(len(images)):
@@ -70,8 +71,8 @@ def handcrafted_parameters(images) -> tuple[np.ndarray, dict]:
 def fused_parameters(images, predictions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """``(predictions fused with each view's straight lines, the lines' weights in lam)``:
     ``lam`` with the plumb lines, ``f`` with trusted vanishing points
-    (:func:`jaxcal.fusion.fuse_with_lines`)."""
-    from jaxcal.fusion import fuse_with_lines
+    (:func:`jaxcal.calibration.fusion.fuse_with_lines`)."""
+    from jaxcal.calibration.fusion import fuse_with_lines
 
     fused = np.array(predictions, np.float64)
     weights = np.zeros(len(fused))

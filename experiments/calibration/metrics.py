@@ -15,8 +15,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from jaxcal.camera import PARAMETER_NAMES
-from jaxcal.models import lam_image
+from jaxcal.geometry.camera import PARAMETER_NAMES
+from jaxcal.nn.models import lam_image
 
 # The order of the paper's Fig. 7 panels, then the absolute lam error and the lam / f**2 error.
 REPORTED = ("lam", "f", "cx", "cy", "lam_abs", "lam_image")

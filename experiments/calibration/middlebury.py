@@ -11,7 +11,8 @@ photographs as taken are pinhole images (``lam = 0``; ``f = 1.343``, a 41-degree
 
 Beside them, each photograph is warped by the division model to each ``lam`` of ``--lam`` at the
 widest focal length that keeps every pixel inside the photograph
-(:func:`jaxcal.synth.min_feasible_focal`), the principal point and the size kept: real image
+(:func:`jaxcal.synthesis.synth.min_feasible_focal`), the principal point and the size kept: real
+image
 content with a known synthetic distortion, which is how the paper made its training data from
 KITTI's photographs. A network trained on rendered streets meets a real indoor scene here.
 
@@ -59,10 +60,10 @@ def distorted(image: np.ndarray, K: np.ndarray, lam: float, source_lam: float = 
     resampling."""
     import jax.numpy as jnp
 
-    from jaxcal.camera import Camera
-    from jaxcal.synth import min_feasible_focal
-    from jaxcal.twoview import distort_points
-    from jaxcal.warp import distortion_map, sample_image_stack
+    from jaxcal.geometry.camera import Camera
+    from jaxcal.geometry.twoview import distort_points
+    from jaxcal.geometry.warp import distortion_map, sample_image_stack
+    from jaxcal.synthesis.synth import min_feasible_focal
 
     hw = image.shape[:2]
     f_px, cx_px, cy_px = float(K[0, 0]), float(K[0, 2]), float(K[1, 2])
@@ -113,7 +114,7 @@ def write_folder(out: Path, lams=LAMS) -> dict:
     """The photographs and their distorted views in ``out`` with ``calibration.json``."""
     import cv2
 
-    from jaxcal.camera import Camera
+    from jaxcal.geometry.camera import Camera
 
     if any(not -1.0 <= lam < 0.0 for lam in lams):
         raise ValueError(f"lam values must be in [-1, 0), got {list(lams)}")

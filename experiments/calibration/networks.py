@@ -52,7 +52,7 @@ SHIPPED_NAME = "jaxcal/assets/model.safetensors"
 def load_networks(checkpoints, *, mirror: bool = False) -> dict[str, Network]:
     """``{"deepsup": Network, "multitask": Network}`` from the given checkpoint paths;
     ``mirror`` averages each prediction with the mirrored image's (``jaxcal.load_predictor``)."""
-    from jaxcal.inference import DEFAULT_CHECKPOINT, load_predictor
+    from jaxcal.calibration.inference import DEFAULT_CHECKPOINT, load_predictor
 
     paths = [str(p) for p in checkpoints or ()]
     if not paths and DEFAULT_CHECKPOINT.is_file():
@@ -88,7 +88,8 @@ def load_networks(checkpoints, *, mirror: bool = False) -> dict[str, Network]:
 
 def predict_parameters(predictor, images: np.ndarray, *, batch: int = 8) -> np.ndarray:
     """Per-image ``(f, cx, cy, lam)`` ``(N, 4)`` float64 (normalized, each image's own
-    convention) for ``images (N, H, W, 3)`` of one size (:func:`jaxcal.inference.predict_rows`)."""
-    from jaxcal.inference import predict_rows
+    convention) for ``images (N, H, W, 3)`` of one size
+    (:func:`jaxcal.calibration.inference.predict_rows`)."""
+    from jaxcal.calibration.inference import predict_rows
 
     return predict_rows(predictor, images, batch=batch)

@@ -72,7 +72,7 @@ def check_config(config: CalibrationConfig) -> CalibrationConfig:
         raise ValueError(f"methods must be some of {list(methods.METHODS)}, got {config.methods}")
     if config.source_focal is not None and not config.source_focal > 0:
         raise ValueError(f"source_focal must be positive, got {config.source_focal}")
-    from jaxcal.warp import check_positive_int
+    from jaxcal.geometry.warp import check_positive_int
 
     check_positive_int(config.source_render_scale, "source_render_scale")
     if config.focal_range is not None and not 0 < config.focal_range[0] < config.focal_range[1]:
@@ -172,7 +172,7 @@ def markdown_table(results: dict) -> str:
 
 def run(config: CalibrationConfig, out: Path, argv: list[str], *, synthetic_source=None) -> dict:
     """The whole experiment; writes the CDF figures, ``table.md`` and ``results.json``."""
-    from jaxcal.train import streets_cache_dir
+    from jaxcal.training.train import streets_cache_dir
 
     config = check_config(config)
     started, load = time.perf_counter(), os.getloadavg()

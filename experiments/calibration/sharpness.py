@@ -43,9 +43,9 @@ PHOTO_BLURS = (0.0, 0.35, 0.7, 1.0, 1.5, 2.0)
 
 
 def _records(split: str, hw, count: int) -> list[dict]:
-    from jaxcal import configs, train
     from jaxcal.data import make_source
-    from jaxcal.synth import centred_intrinsics
+    from jaxcal.synthesis.synth import centred_intrinsics
+    from jaxcal.training import configs, train
 
     if split == "val":
         source = train.make_data_source(configs.PRESETS["cpu"], "val")
@@ -74,7 +74,7 @@ def focal_errors(predictor, test_set) -> dict:
     """The network's ``f`` on a :class:`experiments.calibration.data.TestSet`: the median
     relative and signed errors, overall and by true ``f``."""
     from experiments.calibration.networks import predict_parameters
-    from jaxcal.camera import PARAMETER_NAMES
+    from jaxcal.geometry.camera import PARAMETER_NAMES
 
     column = PARAMETER_NAMES.index("f")
     f = test_set.labels[:, column]
@@ -117,7 +117,7 @@ def photo_rows(predictor, folder) -> dict:
 
 
 def run(checkpoint: str | None, count: int, photos=None) -> dict:
-    from jaxcal.inference import load_predictor
+    from jaxcal.calibration.inference import load_predictor
 
     predictor = load_predictor(checkpoint, mirror=False)
     results = synthetic_rows(predictor, count) if count > 0 else {}

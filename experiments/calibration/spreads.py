@@ -4,8 +4,9 @@ A network trained with spread heads (``TrainConfig.spread``) gives each paramete
 scale ``b``; the central ``p`` interval is ``value +- t b ln(1 / (1 - p))`` with a temperature
 ``t`` per parameter. ``calibrate`` sets ``t`` on validation sets alone, so that the median of
 ``|error| / (t b)`` over them is ``ln 2`` (the 50 % interval covers half of them), and writes a
-copy of the model file with ``t`` in its metadata (:func:`jaxcal.checkpoints.with_measurements`),
-where :meth:`jaxcal.inference.Predictor.estimate` reads it. ``report`` measures, on any sets:
+copy of the model file with ``t`` in its metadata (:func:`jaxcal.nn.checkpoints.with_measurements`),
+where :meth:`jaxcal.calibration.inference.Predictor.estimate` reads it. ``report`` measures, on any
+sets:
 the coverage of the 50 % and 90 % intervals per parameter, a reliability plot (nominal against
 observed coverage), and the median ``f`` error of the images whose ``f`` spread is under
 :data:`RELIABLE_F_SPREAD` against the rest.
@@ -33,8 +34,8 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxcal.camera import PARAMETER_NAMES
-from jaxcal.fusion import RELIABLE_F_INTERVAL as RELIABLE_F_SPREAD
+from jaxcal.calibration.fusion import RELIABLE_F_INTERVAL as RELIABLE_F_SPREAD
+from jaxcal.geometry.camera import PARAMETER_NAMES
 
 LEVELS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
 
@@ -42,7 +43,7 @@ LEVELS = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
 def estimates(predictor, images, *, batch: int = 8) -> tuple[np.ndarray, np.ndarray]:
     """``(values, spreads)``, each ``(N, 4)`` float64 in :data:`PARAMETER_NAMES` order, the
     spreads with the predictor's temperature; batches padded to one compiled shape."""
-    from jaxcal.inference import camera_rows, padded_batches
+    from jaxcal.calibration.inference import camera_rows, padded_batches
 
     values, spreads = [], []
     for chunk, count in padded_batches(images, batch):
@@ -99,7 +100,7 @@ def load_sets(photos, synthetic_split: str | None) -> dict:
         test_set = data.photos_test_set(folder)
         sets[Path(folder).expanduser().name] = test_set
     if synthetic_split:
-        from jaxcal.train import streets_cache_dir
+        from jaxcal.training.train import streets_cache_dir
 
         count = {"test": (50, 2, 5), "val": (20, 2, 5)}[synthetic_split]
         sets[f"synthetic_{synthetic_split}"] = data.synthetic_test_set(
@@ -146,9 +147,9 @@ def reliability_figure(report: dict, path: Path) -> Path | None:
 
 def fusion_comparison(images, values, spreads, labels) -> dict:
     """Median relative ``lam`` and ``f`` errors of the fusion with the plumb lines
-    (:func:`jaxcal.fusion.fuse_with_lines`) weighing the network by the constant
-    :data:`jaxcal.fusion.NETWORK_LOG_SPREAD` and by each image's own spread."""
-    from jaxcal.fusion import fuse_with_lines, network_log_spread
+    (:func:`jaxcal.calibration.fusion.fuse_with_lines`) weighing the network by the constant
+    :data:`jaxcal.calibration.fusion.NETWORK_LOG_SPREAD` and by each image's own spread."""
+    from jaxcal.calibration.fusion import fuse_with_lines, network_log_spread
 
     rows = {"constant": [], "learnt": []}
     for i in range(len(values)):
@@ -241,8 +242,8 @@ def main(argv=None) -> int:
     )
     args = parser.parse_args(argv)
 
-    from jaxcal import checkpoints
-    from jaxcal.inference import load_predictor
+    from jaxcal.calibration.inference import load_predictor
+    from jaxcal.nn import checkpoints
 
     out = Path(args.out)
     source = Path(args.checkpoint)

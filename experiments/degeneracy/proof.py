@@ -16,7 +16,7 @@ import dataclasses
 import numpy as np
 
 from experiments.degeneracy import synthetic
-from jaxcal import twoview
+from jaxcal.geometry import twoview
 
 
 @dataclasses.dataclass(frozen=True)

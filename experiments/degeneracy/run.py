@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from experiments.degeneracy import figures, proof, sequence, synthetic
-from jaxcal import twoview
+from jaxcal.geometry import twoview
 
 DEFAULT_OUT = Path(__file__).resolve().parent / "results"
 
@@ -78,7 +78,7 @@ def rendered_studies(config: StudyConfig, camera, options) -> dict:
     reason = reason or sequence.renderer_status()
     if reason is not None:
         return {"skipped": reason}
-    from jaxcal.calibrate import enable_compilation_cache
+    from jaxcal.calibration.calibrate import enable_compilation_cache
 
     enable_compilation_cache()  # the ray caster's compilation is most of a quick run
     out = {}

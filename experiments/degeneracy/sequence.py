@@ -22,7 +22,7 @@ import cv2
 import numpy as np
 
 from experiments.degeneracy import synthetic
-from jaxcal import twoview
+from jaxcal.geometry import twoview
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -141,7 +141,7 @@ def renderer_status() -> str | None:
     """``None`` when the renderer and the warp can be imported, else why not (one line)."""
     try:
         scenes = importlib.import_module("jaxcal.scenes")
-        warp = importlib.import_module("jaxcal.warp")
+        warp = importlib.import_module("jaxcal.geometry.warp")
     except ImportError as error:
         return f"rendered sequences skipped: {error}"
     for module, name in ((scenes, "render_sequence"), (warp, "distort_image")):
@@ -157,8 +157,8 @@ def render_distorted(seed: int, n_frames: int, motion: str, camera, *, src_hw):
     import jax
 
     from jaxcal import Camera
+    from jaxcal.geometry.warp import distort_image
     from jaxcal.scenes import render_sequence
-    from jaxcal.warp import distort_image
 
     K_src = source_K_for(camera, src_hw)
     rendered = render_sequence(seed, n_frames, motion=motion, size=tuple(src_hw), K=K_src)

@@ -12,7 +12,7 @@ import dataclasses
 import numpy as np
 from scipy.spatial.transform import Rotation
 
-from jaxcal import twoview
+from jaxcal.geometry import twoview
 
 
 @dataclasses.dataclass(frozen=True)

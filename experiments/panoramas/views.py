@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxcal.synth import SynthesisRanges
+from jaxcal.synthesis.synth import SynthesisRanges
 
 PITCH_DEG, ROLL_DEG = (-25.0, 25.0), (-10.0, 10.0)
 

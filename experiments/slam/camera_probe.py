@@ -178,7 +178,7 @@ def main(argv=None) -> int:
         config = slam.SlamConfig(checkpoints=tuple(args.checkpoint))
         config = slam.check_config(slam.quick(config) if args.quick else config)
         views = args.views or (20 if args.quick else 100)
-        from jaxcal.train import streets_cache_dir
+        from jaxcal.training.train import streets_cache_dir
 
         results = probe(config, views, cache_dir=streets_cache_dir())  # renders views once
         return results | {"config": dataclasses.asdict(config)}

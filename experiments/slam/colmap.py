@@ -27,9 +27,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-# The pycolmap steps are the product's (jaxcal.video.colmap); the experiment adds its two-pass
+# The pycolmap steps are the product's (jaxcal.calibration.video.colmap); the experiment adds its
+# two-pass
 # rows and the worker entry point.
-from jaxcal.video.colmap import (  # noqa: F401
+from jaxcal.calibration.video.colmap import (  # noqa: F401
     CAMERA_MODELS,
     CameraSpec,
     ColmapOptions,

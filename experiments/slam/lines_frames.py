@@ -2,7 +2,7 @@
 
 ``python -m jaxcal.calibrate`` takes a sequence's distortion and principal point from one
 plumb-line fit to the curves of its frames pooled
-(:func:`jaxcal.baselines.lines.estimate_lambda_frames`) when they hold enough straight curves,
+(:func:`jaxcal.calibration.lines.estimate_lambda_frames`) when they hold enough straight curves,
 and keeps the network's per-frame median otherwise. This measures where "enough" lies: on the
 drives of :mod:`experiments.slam.video_calibration` (the same scenes and cameras for the same
 ``--seed``), the fit to ``k`` frames spread evenly over the first ``--frames`` against DeepSup's
@@ -22,7 +22,7 @@ import numpy as np
 
 from experiments.calibration.report import compute_and_publish
 from experiments.slam import methods, video_calibration
-from jaxcal.camera import Camera
+from jaxcal.geometry.camera import Camera
 
 DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "lines_frames"
 DEFAULT_COUNTS = (1, 2, 4, 8, 16, 32, 100)
@@ -43,7 +43,7 @@ def _errors(camera: Camera, truth: Camera, hw) -> dict:
 
 def drive_rows(network, seq, frames: int, counts) -> list[dict]:
     """Per frame count: the pooled fit's curves and errors, and the network median's errors."""
-    from jaxcal.baselines.lines import estimate_lambda_frames
+    from jaxcal.calibration.lines import estimate_lambda_frames
 
     used = seq.frames[:frames]
     rows_all, _ = methods.network_predictions(network, used, len(used))

@@ -1,7 +1,8 @@
 """Step (1): the calibration each row of the table gives COLMAP.
 
 - ``deepsup``, ``multitask``: jaxcal's network on each of the first ``calib_frames`` frames, the
-  per-parameter median (:func:`jaxcal.inference.aggregate_records`, the paper's procedure); fixed.
+  per-parameter median (:func:`jaxcal.calibration.inference.aggregate_records`, the paper's
+  procedure); fixed.
 - ``deepsup_refined``: DeepSup's calibration as the starting point of COLMAP's self-calibration
   (the mapper refines ``f`` and ``k`` from it, as in ``colmap_selfcal``): what a good initial
   guess is worth to bundle adjustment. Not the paper's two-step approach, which fixes the camera.
@@ -14,7 +15,7 @@
   ``deepsup_refined`` does: the principal point stays the network's.
 - ``deepsup_lines``: DeepSup's focal length (the median, as ``deepsup``) with the distortion and
   its centre (the principal point) from one plumb-line fit to the curves of the same frames
-  pooled (:func:`jaxcal.baselines.lines.estimate_lambda_frames`); fixed. The network is the only
+  pooled (:func:`jaxcal.calibration.lines.estimate_lambda_frames`); fixed. The network is the only
   source of ``f``; the curves of a hundred frames pin ``k`` and the centre better than it does.
 - ``deepsup_lines_remapped_fk``: that camera through ``deepsup_remapped_fk``'s two passes
   (COLMAP refines ``f`` and ``k``, the principal point stays the plumb lines'; then mapped again
@@ -49,7 +50,7 @@ import numpy as np
 
 from experiments.calibration.networks import Network, predict_parameters
 from experiments.slam.colmap import CameraSpec
-from jaxcal.camera import Camera
+from jaxcal.geometry.camera import Camera
 
 DEFAULT_FOCAL_FACTOR = 1.2
 METHODS = (
@@ -169,12 +170,13 @@ def network_method(
     predicted: tuple[np.ndarray, float] | None = None,
 ) -> Method:
     """The network's per-parameter median over the first ``calib_frames`` frames; ``fuse``:
-    each frame's ``lam`` fused with its plumb lines first (``jaxcal.calibrate``'s default).
+    each frame's ``lam`` fused with its plumb lines first (``jaxcal.calibration.calibrate``'s
+    default).
     ``predicted``: :func:`network_predictions` of the same frames, reused rather than run
     again (its seconds count in the row's)."""
     from experiments.calibration.methods import fused_parameters
-    from jaxcal.export import camera_record
-    from jaxcal.inference import aggregate_records
+    from jaxcal.calibration.export import camera_record
+    from jaxcal.calibration.inference import aggregate_records
 
     if network.predictor is None:
         return Method(network.model, None, None, network.reason)
@@ -219,7 +221,7 @@ def refined_method(
 def network_lines_method(network_row: Method, frames: np.ndarray, calib_frames: int) -> Method:
     """``network_row``'s focal length with ``k`` and the distortion centre of one plumb-line
     fit to the curves of the first ``calib_frames`` frames."""
-    from jaxcal.baselines.lines import estimate_lambda_frames
+    from jaxcal.calibration.lines import estimate_lambda_frames
 
     if network_row.spec is None:
         return dataclasses.replace(network_row, key="deepsup_lines")
@@ -242,7 +244,7 @@ def network_lines_method(network_row: Method, frames: np.ndarray, calib_frames: 
 
 
 def handcrafted_method(frames: np.ndarray, calib_frames: int) -> Method:
-    from jaxcal.baselines.lines import estimate_lambda, lam_from_k_diag
+    from jaxcal.calibration.lines import estimate_lambda, lam_from_k_diag
 
     started = time.perf_counter()
     hw = frames.shape[1:3]

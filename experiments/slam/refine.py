@@ -33,7 +33,7 @@ import numpy as np
 
 from experiments.calibration.report import write_outputs
 from experiments.slam import colmap, evaluate, methods, sequence, video_calibration
-from jaxcal.camera import Camera
+from jaxcal.geometry.camera import Camera
 
 DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "refine"
 TURN_DRIVES = 5
@@ -88,7 +88,7 @@ def choose_drives(n_frames: int) -> tuple[list[int], list[int]]:
 def run_calibrate(seq: sequence.Sequence, work: Path) -> dict:
     """``python -m jaxcal.calibrate FOLDER --sequence --refine --json`` on the drive's frames:
     its JSON aggregate and the wall seconds it took."""
-    from jaxcal import calibrate
+    from jaxcal.calibration import calibrate
 
     folder = work / "frames"
     colmap.write_frames(seq.frames, folder)

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxcal.camera import Camera
+from jaxcal.geometry.camera import Camera
 
 # KITTI's colour camera (1242x375, f = 721.5 px, c = (609.6, 172.9)) in the normalized convention.
 KITTI_CAMERA = {"f": 721.5 / 1242, "cx": 609.6 / 1242, "cy": 172.9 / 375}
@@ -86,7 +86,7 @@ def distort_frames(images: np.ndarray, K_src: np.ndarray, camera: Camera, hw) ->
     fraction of the worst frame)``."""
     import jax
 
-    from jaxcal.warp import distort_image
+    from jaxcal.geometry.warp import distort_image
 
     warp = jax.jit(lambda image: distort_image(image, K_src, camera, hw))
     frames, valid = [], 1.0

@@ -5,11 +5,12 @@ A video's calibration three ways, over its first ``--frames`` frames:
 - ``network``: DeepSup on each frame, the per-parameter median (the paper's procedure; the SLAM
   table's ``deepsup`` row);
 - ``network, lam fused per frame``: the same, with each frame's ``lam`` fused with its own plumb
-  lines before the median (:func:`jaxcal.fusion.fuse_with_lines`; ``python -m jaxcal.calibrate``'s
+  lines before the median (:func:`jaxcal.calibration.fusion.fuse_with_lines`; ``python -m
+  jaxcal.calibrate``'s
   default method);
 - ``network + lines``: the same ``f``, with the distortion and its centre (the principal point)
   from one plumb-line fit to the curves of all those frames pooled
-  (:func:`jaxcal.baselines.lines.estimate_lambda_frames`; the ``deepsup_lines`` row,
+  (:func:`jaxcal.calibration.lines.estimate_lambda_frames`; the ``deepsup_lines`` row,
   ``python -m jaxcal.calibrate --sequence-lines``).
 
 The drives: the SLAM drive itself (scene 82, KITTI's camera) and ``--drives`` more of other
@@ -38,7 +39,7 @@ import numpy as np
 from experiments.calibration.report import compute_and_publish, experiment_parser
 from experiments.slam import methods, sequence
 from experiments.slam import run as slam
-from jaxcal.camera import Camera
+from jaxcal.geometry.camera import Camera
 
 DEFAULT_OUT = Path(__file__).resolve().parent / "results" / "video_calibration"
 # Dash-cam-like cameras (normalized, DESIGN.md): focal lengths around KITTI's 0.58 and wider

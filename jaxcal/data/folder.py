@@ -7,7 +7,7 @@ Calibration files (found in the folder as ``calibration.json``, ``calibration.ya
   ``distortion_coefficients`` (``k1 k2 p1 p2 [k3]``, optional) and ``image_width`` /
   ``image_height`` (the size ``camera_matrix`` is for; optional, default: each image's own). A
   non-zero distortion is converted to the division model
-  (:meth:`jaxcal.camera.Camera.from_opencv`) and elements carry ``"lam"``.
+  (:meth:`jaxcal.geometry.camera.Camera.from_opencv`) and elements carry ``"lam"``.
 - **jaxcal JSON** (the schema ``python -m jaxcal.calibrate --json`` writes, DESIGN.md):
   ``{"version": 1, "images": [{"path", "width", "height", "f", "cx", "cy", "lam", "K"}, ...],
   "aggregate": {"f", "cx", "cy", "lam", "K"}}``. An image listed in ``images`` (by its path
@@ -40,7 +40,6 @@ import numpy as np
 from jaxcal.data.images import (
     FileRecords,
     check_on_error,
-    check_size,
     division_from_opencv,
     fit_to_size,
     key_error,
@@ -48,6 +47,7 @@ from jaxcal.data.images import (
     read_image,
     resize_K,
 )
+from jaxcal.validation import check_size
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 CALIBRATION_NAMES = (

@@ -1,14 +1,15 @@
 """Image files, and the intrinsics that follow an image through crop and resize.
 
-Pixel convention (DESIGN.md, :mod:`jaxcal.camera`): pixel centres at integers, ``(0, 0)`` the
+Pixel convention (DESIGN.md, :mod:`jaxcal.geometry.camera`): pixel centres at integers, ``(0, 0)``
+the
 centre of the top-left pixel. Cropping at ``(x0, y0)`` moves the principal point by the offset;
 resizing by ``s`` maps ``x' = (x + 0.5) s - 0.5`` (what ``cv2.resize`` does), so
 ``f' = f s`` and ``c' = (c + 0.5) s - 0.5``. ``K`` keeps ``fx`` and ``fy`` apart: a resize that
-changes the aspect by a fraction of a pixel stays exact in ``K`` (``jaxcal.camera.Camera``
+changes the aspect by a fraction of a pixel stays exact in ``K`` (``jaxcal.geometry.camera.Camera``
 averages them into one ``f`` when it reads ``K``).
 
 Every source brings its images to one size ``hw`` the same way: centre-crop to ``hw``'s aspect
-(:func:`jaxcal.camera.aspect_crop_box`), then resize.
+(:func:`jaxcal.geometry.camera.aspect_crop_box`), then resize.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ import cv2
 import numpy as np
 
 from jaxcal import validation
-from jaxcal.camera import Camera, aspect_crop_box
+from jaxcal.geometry.camera import Camera, aspect_crop_box
 
 ON_ERROR_CHOICES = ("raise", "skip")
 
@@ -101,7 +102,7 @@ def normalized_K(f: float, cx: float, cy: float, hw: tuple[int, int]) -> np.ndar
 
 def division_from_opencv(K, dist, hw: tuple[int, int]) -> tuple[np.ndarray, float]:
     """An OpenCV calibration ``(K, dist)`` of images of ``hw`` as the division model:
-    ``(pinhole K (3, 3), lam)``, fitted by :meth:`jaxcal.camera.Camera.from_opencv`."""
+    ``(pinhole K (3, 3), lam)``, fitted by :meth:`jaxcal.geometry.camera.Camera.from_opencv`."""
     camera = Camera.from_opencv(K, dist, hw)
     return pinhole_K(*(float(v) for v in camera.pixel_params(hw))), float(camera.lam)
 
@@ -128,17 +129,6 @@ def fit_to_size(image: np.ndarray, K: np.ndarray, size: tuple[int, int]):
         method = cv2.INTER_AREA if shrinking else cv2.INTER_LINEAR
         window = cv2.resize(window, (size[1], size[0]), interpolation=method)
     return np.ascontiguousarray(window), fit_K(K, hw, size).astype(np.float32)
-
-
-def check_size(size, name: str = "size") -> tuple[int, int]:
-    """``size`` as ``(height, width)`` positive ints, or a ``ValueError``."""
-    try:
-        height, width = (int(v) for v in size)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name} must be (height, width), got {size!r}") from None
-    if height < 1 or width < 1:
-        raise ValueError(f"{name} must be positive, got {size!r}")
-    return height, width
 
 
 # ---- bad records: raise, or skip and count --------------------------------------------------

@@ -8,7 +8,8 @@ Layouts (the KITTI Raw downloads, unpacked under one root):
   have another size).
 - unsynced + unrectified ("extract"): ``DATE/DATE_drive_NNNN_extract/image_0X/data/*.png``.
   Images keep the lens distortion; OpenCV's ``K_0X``, ``D_0X`` (for ``S_0X``) are converted to
-  the one-parameter division model by :meth:`jaxcal.camera.Camera.from_opencv`, as the paper did
+  the one-parameter division model by :meth:`jaxcal.geometry.camera.Camera.from_opencv`, as the
+  paper did
   for its test sequence: elements then carry ``"lam"`` next to the pinhole ``"K"``.
 
 Camera poses (ground truth for SLAM) come from OXTS, as pykitti computes them: a Mercator
@@ -49,13 +50,13 @@ import numpy as np
 from jaxcal.data.images import (
     FileRecords,
     check_on_error,
-    check_size,
     division_from_opencv,
     fit_to_size,
     key_error,
     read_image,
     resize_K,
 )
+from jaxcal.validation import check_size
 
 # ---- the paper's splits ---------------------------------------------------------------------
 

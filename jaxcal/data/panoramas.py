@@ -122,7 +122,7 @@ def panorama_view(panorama, rotation, camera, out_hw, *, supersample: int = 1):
     static), ``vmap`` over panoramas, rotations and cameras, and ``grad`` work."""
     import jax.numpy as jnp
 
-    from jaxcal.synth import box_downsample
+    from jaxcal.synthesis.synth import box_downsample
 
     height, width = out_hw
     fine_hw = (height * supersample, width * supersample)
@@ -139,7 +139,7 @@ def _camera_at(camera, out_hw, factor: int):
     fine pixels."""
     if factor == 1:
         return camera
-    from jaxcal.camera import Camera
+    from jaxcal.geometry.camera import Camera
 
     height, width = out_hw
     shift = (factor - 1) / 2.0
@@ -217,8 +217,8 @@ class PanoramaSource:
         supersample: int = 1,
         scene_of: dict[str, str] | None = None,
     ):
-        from jaxcal.data.images import check_size
-        from jaxcal.synth import centred_intrinsics
+        from jaxcal.synthesis.synth import centred_intrinsics
+        from jaxcal.validation import check_size
 
         self.folder = Path(root).expanduser() / split
         if not self.folder.is_dir():
@@ -260,7 +260,7 @@ class PanoramaSource:
         return self._decoded[index]
 
     def __getitem__(self, key: int) -> dict:
-        from jaxcal.camera import Camera
+        from jaxcal.geometry.camera import Camera
 
         key = int(key)
         if not 0 <= key < len(self):

@@ -30,14 +30,14 @@ from pathlib import Path
 import numpy as np
 
 from jaxcal.data.images import (
-    check_size,
     fit_to_size,
     read_image,
     resize_K,
     write_bytes_atomic,
     write_png,
 )
-from jaxcal.warp import check_positive_int
+from jaxcal.geometry.warp import check_positive_int
+from jaxcal.validation import check_size
 
 SPLIT_SEEDS = {"test": (0, 100), "val": (100, 1000), "train": (1000, 2**31)}
 # Scenes x views per split by default: ~30K training views, as the paper's KITTI training set.
@@ -248,7 +248,7 @@ def main(argv=None) -> int:
     import argparse
 
     from jaxcal.scenes import VIEWPOINTS  # jax: only here, not in the loader's workers
-    from jaxcal.synth import centred_intrinsics
+    from jaxcal.synthesis.synth import centred_intrinsics
 
     parser = argparse.ArgumentParser(
         prog="python -m jaxcal.data.streets",

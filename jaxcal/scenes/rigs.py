@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from jaxcal.data.images import check_size as _check_hw
+from jaxcal.validation import check_size as _check_hw
 
 KITTI_HW = (375, 1242)
 KITTI_F_PX = 721.5

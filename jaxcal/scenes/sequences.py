@@ -16,9 +16,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxcal.data.images import check_size
 from jaxcal.scenes import appearance, layout, raycast, rigs, rooms, shading
 from jaxcal.scenes.appearance import Look, Sensor
+from jaxcal.validation import check_size
 
 MOTIONS = ("drive", "forward", "lateral", "rotate")
 # Where render_views puts its cameras: "drive" looks along the street from the travel lanes, as a

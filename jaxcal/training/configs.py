@@ -11,10 +11,10 @@ from __future__ import annotations
 import dataclasses
 import math
 
-from jaxcal import models
-from jaxcal.augment import AugmentConfig
-from jaxcal.resolution import MAX_INPUT_BLUR_PX
-from jaxcal.synth import CAMERA_DRAWS
+from jaxcal.nn import models
+from jaxcal.synthesis.augment import AugmentConfig
+from jaxcal.synthesis.resolution import MAX_INPUT_BLUR_PX
+from jaxcal.synthesis.synth import CAMERA_DRAWS
 
 # The paper's synthesis ranges (DESIGN.md), in the normalized convention of the output image, as
 # hashable (name, (low, high)) pairs for the frozen config.
@@ -42,30 +42,34 @@ class TrainConfig:
     image_hw: tuple[int, int] = (320, 960)  # network input
     source_hw: tuple[int, int] = KITTI_HW  # calibrated source images fed to the synthesis
     # Focal length f_px / W of the rendered streets sources, every split (None: KITTI's 0.58).
-    # Wider sources make more of the paper's (f, lam) box feasible (jaxcal.synth).
+    # Wider sources make more of the paper's (f, lam) box feasible (jaxcal.synthesis.synth).
     source_focal: float | None = None
     # Render the streets sources at this multiple of source_hw and area-average them down, every
     # split (jaxcal.data.streets): more rays a pixel than the renderer's two, as a lens and a
     # sensor integrate.
     source_render_scale: int = 1
-    # The heads' output ranges (their centres and widths scale the regressed offsets, jaxcal.models)
+    # The heads' output ranges (their centres and widths scale the regressed offsets,
+    # jaxcal.nn.models)
     # and the loss's units; the synthesis draws cameras from them unless synthesis_ranges is set.
     ranges: tuple = PAPER_RANGES
     # Where the synthesis draws cameras (None: ranges). Separate, so that a network can be
     # fine-tuned on a wider box (--focal-range) without changing what its outputs mean.
     synthesis_ranges: tuple | None = None
-    # Which of lam and f the synthesis draws uniformly first (jaxcal.synth.sample_cameras):
+    # Which of lam and f the synthesis draws uniformly first
+    # (jaxcal.synthesis.synth.sample_cameras):
     # lam_first keeps lam uniform and thins f where strong distortion does not fit (low f, wide
     # cameras); f_first keeps f uniform and thins the strongest lam instead.
     camera_draw: str = "lam_first"
-    # Warp at this multiple of image_hw and box-filter down (jaxcal.synth.synthesize): training
+    # Warp at this multiple of image_hw and box-filter down (jaxcal.synthesis.synth.synthesize):
+    # training
     # images antialiased as the predictor's area resize makes every input (1: the paper's warp).
     supersample: int = 1
     # Blur every network input, in training, validation and at inference alike, to this total
-    # Gaussian sigma in network pixels, each by what it lacks (jaxcal.resolution): a narrow
+    # Gaussian sigma in network pixels, each by what it lacks (jaxcal.synthesis.resolution): a
+    # narrow
     # camera's magnified source and a photograph's crisp pixels then look alike (0: off).
     input_blur: float = 0.0
-    # Mirror this fraction of the training images left-right, cx following (jaxcal.synth.
+    # Mirror this fraction of the training images left-right, cx following (jaxcal.synthesis.synth.
     # random_mirror; the paper: none). Validation images are never mirrored.
     mirror: float = 0.0
     distortion_target: str = "lam"  # lam | lam_image: what the distortion head regresses (models)
@@ -91,8 +95,8 @@ class TrainConfig:
     # distorted on device as the rendered ones are.
     real_sources: tuple = ()
     panorama_views: int = 32  # views cut from each training panorama
-    # The network also predicts a Laplace scale per parameter (jaxcal.models, "Spreads"), fitted
-    # by its negative log-likelihood at this weight beside the values' L1 (jaxcal.train).
+    # The network also predicts a Laplace scale per parameter (jaxcal.nn.models, "Spreads"), fitted
+    # by its negative log-likelihood at this weight beside the values' L1 (jaxcal.training.train).
     spread: bool = False
     spread_weight: float = 0.25
     batch_size: int = 40  # synthetic images per step, over all devices and hosts
@@ -112,7 +116,8 @@ class TrainConfig:
     keep_checkpoints: int = 3
     loader_workers: int = 0
     cache_sources: bool = False  # keep decoded training sources in memory (data.loader)
-    # Photometric domain randomization after the synthesis, training images only (jaxcal.augment;
+    # Photometric domain randomization after the synthesis, training images only
+    # (jaxcal.synthesis.augment;
     # the paper had none: its sources were real photographs already).
     augment: AugmentConfig = AugmentConfig.none()
 
@@ -296,13 +301,15 @@ PRESETS = {
     #   from KITTI-like sources no camera with f < 0.64 is feasible, and KITTI's own camera
     #   (f 0.58, lam -0.39) needs f >= 0.78; from these, 96 % of the paper's box is reachable
     #   (docs/synthesis.md);
-    # - the distortion head regresses lam_image = lam / f**2, what the pixels show (jaxcal.models):
+    # - the distortion head regresses lam_image = lam / f**2, what the pixels show
+    # (jaxcal.nn.models):
     #   in an A/B from the same start it reached a lower lam error than regressing lam;
     # - batch 32 = 16 sources x 2 cameras, Adam at the paper's 1e-3 with 200 warmup steps and a
     #   cosine decay to 0 over 14 epochs of 10 images per source (8750 steps, 280K images): in a
     #   fixed budget the decay buys the final accuracy that a constant rate leaves on the table;
     #   the shipped model went on with --init jaxcal:RUN --epochs 25 (another 500K images);
-    # - photometric augmentation (jaxcal.augment defaults) for the step from rendered to real.
+    # - photometric augmentation (jaxcal.synthesis.augment defaults) for the step from rendered to
+    # real.
     # What it reaches (jaxcal/assets/MODEL_CARD.md; the shipped model went on to sharp sources,
     # then --scenes 4000 and 8000 with --mirror 0.5, then 400x1040 sources, which no training
     # image magnifies at this input, where 320x830 ones are magnified 1.19x at f 1.8): absolute

@@ -19,7 +19,7 @@ or fp32, with the training config JSON in the file's metadata. Loading it needs 
 An ensemble file (``export_ensemble``) holds several such models in one ``.safetensors``: member
 ``i``'s arrays under ``member<i>/``, and in the metadata ``members``, the JSON list of each
 member's ``{"config", "step"}``. :func:`load_models_for_inference` reads either kind;
-:func:`jaxcal.load_predictor` averages an ensemble's members (:class:`jaxcal.inference.
+:func:`jaxcal.load_predictor` averages an ensemble's members (:class:`jaxcal.calibration.inference.
 EnsemblePredictor`).
 
 A weight average (``export_weight_average``) is one model again: the weighted mean of the arrays
@@ -150,7 +150,7 @@ def restore(manager, *, model_target, opt_target=None, step: int | None = None) 
 
 def create_model_from_config(config: dict, *, rngs: nnx.Rngs | None = None):
     """The (randomly initialized) network a training ``config`` dict describes."""
-    from jaxcal import models
+    from jaxcal.nn import models
 
     try:
         ranges = {name: tuple(bounds) for name, bounds in config["ranges"]}
@@ -458,7 +458,7 @@ def _load_safetensors_model(path: pathlib.Path):
     if "config" not in metadata:
         raise CheckpointError(
             f"{path} is an ensemble of {len(json.loads(metadata['members']))} models, not one "
-            "(jaxcal.checkpoints.load_models_for_inference reads it)"
+            "(jaxcal.nn.checkpoints.load_models_for_inference reads it)"
         )
     return _model_from_tensors(tensors, json.loads(metadata["config"]), path)
 
@@ -468,7 +468,7 @@ def _path_name(key_path) -> str:
 
 
 def main(argv=None) -> int:
-    """``python -m jaxcal.checkpoints export SRC OUT.safetensors [--dtype D]``, or
+    """``python -m jaxcal.nn.checkpoints export SRC OUT.safetensors [--dtype D]``, or
     ``ensemble OUT.safetensors SRC SRC... [--dtype D]``, or
     ``average OUT.safetensors SRC SRC... [--weights W W...] [--dtype D]``."""
     from jaxcal import allocator
@@ -478,7 +478,7 @@ def main(argv=None) -> int:
     import sys
 
     parser = argparse.ArgumentParser(
-        prog="python -m jaxcal.checkpoints",
+        prog="python -m jaxcal.nn.checkpoints",
         description="Export a training checkpoint (or an ensemble of them) to one .safetensors "
         "model file.",
     )

@@ -1,7 +1,7 @@
 """ImageNet initialization: a torchvision ResNet-34 state dict -> the jaxcal backbone.
 
 torchvision names (``conv1.weight``, ``bn1.running_mean``, ``layer2.0.downsample.0.weight``,
-``layer2.0.downsample.1.bias``...) map one to one onto :class:`jaxcal.models.ResNet`'s attributes
+``layer2.0.downsample.1.bias``...) map one to one onto :class:`jaxcal.nn.models.ResNet`'s attributes
 (``conv1/kernel``, ``bn1/mean``, ``layer2/0/downsample_conv/kernel``,
 ``layer2/0/downsample_bn/bias``); convolution kernels go from PyTorch's ``(out, in, kh, kw)`` to
 Flax's ``(kh, kw, in, out)``. ``fc.*`` and ``num_batches_tracked`` are dropped. Both
@@ -77,7 +77,7 @@ def _flax_path(torch_key: str) -> tuple[str, tuple, str] | None:
 
 def convert_state_dict(state_dict: dict) -> dict:
     """torchvision ResNet state dict -> ``{"params": ..., "batch_stats": ...}`` pure dicts in
-    the layout of :class:`jaxcal.models.ResNet`."""
+    the layout of :class:`jaxcal.nn.models.ResNet`."""
     converted = {"params": {}, "batch_stats": {}}
     for key, value in state_dict.items():
         target = _flax_path(key)
@@ -103,7 +103,7 @@ def _leaves(tree, prefix=()):
 
 
 def load_torchvision_backbone(backbone: nnx.Module, path_or_state_dict) -> None:
-    """Overwrite ``backbone`` (a :class:`jaxcal.models.ResNet`) with torchvision weights, in
+    """Overwrite ``backbone`` (a :class:`jaxcal.nn.models.ResNet`) with torchvision weights, in
     place. Every backbone array must be present with the right shape."""
     state_dict = (
         read_state_dict(path_or_state_dict)

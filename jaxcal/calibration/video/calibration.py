@@ -9,7 +9,8 @@ video's motion lets it.
    verified with that camera, incremental mapping from it refining ``f`` and ``k`` (the
    principal point stays the plumb lines': refined too, it moved only part of the way to the
    truth and mapped worse, experiments/slam/README.md).
-3. The reconstruction's own poses measured window by window (:mod:`jaxcal.video.motion`): where
+3. The reconstruction's own poses measured window by window
+(:mod:`jaxcal.calibration.video.motion`): where
    the camera never turns nor moves off its optical axis (the paper's degenerate forward
    motion), the bundle adjustment's ``f`` and ``lam`` drift with nothing to hold them, so the
    single-frame estimate is kept and a warning says so.
@@ -31,8 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
-from jaxcal.camera import Camera
-from jaxcal.video import colmap, motion
+from jaxcal.calibration.video import colmap, motion
+from jaxcal.geometry.camera import Camera
 
 PARAMETERS = ("f", "cx", "cy", "lam")
 MIN_FRAMES = 10  # fewer frames than this cannot give a reconstruction to refine a camera in
@@ -65,7 +66,7 @@ class VideoCalibration:
         (normalized units), ``None`` where not refined or not estimable.
       reprojection_error_px: the reconstruction's mean reprojection error with ``camera``.
       registered_frames, frames_used: frames in the largest model, of those given to pycolmap.
-      degeneracy: :func:`jaxcal.video.motion.verdict` of the reconstruction's motion, or
+      degeneracy: :func:`jaxcal.calibration.video.motion.verdict` of the reconstruction's motion, or
         ``{"verdict": "unknown", ...}`` without a reconstruction.
       warnings: one line each (the caller prints them).
       provenance: the inputs, settings and timings.
@@ -256,10 +257,10 @@ def single_frame_camera(
 ) -> tuple[Camera, dict]:
     """The network's median over the first ``calib_frames`` frames, with ``lam`` and the
     principal point from the pooled plumb lines where they hold at least
-    :data:`jaxcal.calibrate.MIN_POOLED_CURVES` straight curves; and how it was obtained."""
-    from jaxcal.baselines.lines import estimate_lambda_frames
-    from jaxcal.calibrate import MIN_POOLED_CURVES
-    from jaxcal.inference import predict_rows
+    :data:`jaxcal.calibration.lines.MIN_POOLED_CURVES` straight curves; and how it was
+    obtained."""
+    from jaxcal.calibration.inference import predict_rows
+    from jaxcal.calibration.lines import MIN_POOLED_CURVES, estimate_lambda_frames
 
     used = frames[:calib_frames]
     advance = _stage(progress, "single-frame estimate", len(used))
@@ -334,7 +335,8 @@ def _reconstruct(
 
 
 def choose_model(models: list) -> tuple[object | None, dict | None]:
-    """The model whose camera to use and the :func:`jaxcal.video.motion.verdict` of its poses:
+    """The model whose camera to use and the :func:`jaxcal.calibration.video.motion.verdict` of its
+    poses:
     the largest model whose motion fixes ``f`` and ``lam`` and holds at least
     :data:`MIN_MODEL_FRAMES` frames, else the largest. Where the mapper broke the sequence into
     several models, the turn may lie in a smaller one."""
@@ -408,7 +410,7 @@ def calibrate_video(
     provenance = {"frames_given": len(frames), "seed": int(seed)}
     if initial is None:
         if predictor is None:
-            from jaxcal.inference import load_predictor
+            from jaxcal.calibration.inference import load_predictor
 
             predictor = load_predictor(checkpoint)
         initial, provenance["initial"] = single_frame_camera(frames, predictor, progress=progress)

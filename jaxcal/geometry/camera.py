@@ -19,7 +19,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxcal.distortion import distort, undistort
+from jaxcal.geometry.distortion import distort, undistort
 
 PARAMETER_NAMES = ("f", "cx", "cy", "lam")
 

@@ -4,7 +4,8 @@ Conventions (DESIGN.md): points are ``(N, 2)`` arrays on the normalized *distort
 ``s_d = ((x - cx_px) / f_px, (y - cy_px) / f_px)``, with ``f`` and ``c`` known; both views share
 one division-model ``lam``. The undistorted ray of ``s_d`` is the lifted point
 
-    q = (x_d, y_d, 1 + lam |s_d|^2)          (s_u = s_d / (1 + lam |s_d|^2), jaxcal.distortion)
+    q = (x_d, y_d, 1 + lam |s_d|^2)          (s_u = s_d / (1 + lam |s_d|^2),
+    jaxcal.geometry.distortion)
 
 (the paper's Eq. 3, its epipolar constraint, prints ``x_d^2, y_d^2`` in the first two slots: a
 typo). A point ``X1`` in camera 1 is ``X2 = R X1 + t`` in camera 2, ``E = [t]_x R`` and

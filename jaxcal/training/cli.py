@@ -1,16 +1,17 @@
 """The command line of ``python -m jaxcal.train``, importable without jax.
 
 Building the parser needs only the names of the presets and choices, kept here as plain tuples
-(``tests/test_train.py`` checks them against :mod:`jaxcal.configs`, :mod:`jaxcal.models` and
-:mod:`jaxcal.synth`), so ``--help`` and a bad argument answer before jax and flax load.
+(``tests/test_train.py`` checks them against :mod:`jaxcal.training.configs`,
+:mod:`jaxcal.nn.models` and
+:mod:`jaxcal.synthesis.synth`), so ``--help`` and a bad argument answer before jax and flax load.
 """
 
 from __future__ import annotations
 
 import argparse
 
-# The names in jaxcal.configs.PRESETS, jaxcal.models.DISTORTION_TARGETS and
-# jaxcal.synth.CAMERA_DRAWS; those modules import jax.
+# The names in jaxcal.training.configs.PRESETS, jaxcal.nn.models.DISTORTION_TARGETS and
+# jaxcal.synthesis.synth.CAMERA_DRAWS; those modules import jax.
 PRESET_NAMES = ("cpu", "paper", "smoke")
 MODELS = ("deepsup", "multitask")
 DISTORTION_TARGETS = ("lam", "lam_image")
@@ -56,7 +57,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--distortion-target",
         choices=DISTORTION_TARGETS,
-        help="what the distortion head regresses (jaxcal.models)",
+        help="what the distortion head regresses (jaxcal.nn.models)",
     )
     parser.add_argument("--source-focal", type=float, help="f_px / W of rendered sources")
     parser.add_argument(
@@ -76,7 +77,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=float,
         metavar="SIGMA",
         help="blur every network input to this Gaussian sigma in pixels, in training and at "
-        "inference (jaxcal.resolution; default 0: off)",
+        "inference (jaxcal.synthesis.resolution; default 0: off)",
     )
     parser.add_argument(
         "--mirror",
@@ -155,8 +156,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--sharpen",
         type=float,
         metavar="P",
-        help="unsharp-mask this fraction of the training images (jaxcal.augment p_sharpen, on "
-        "top of --augment; default: the preset's)",
+        help="unsharp-mask this fraction of the training images (jaxcal.synthesis.augment "
+        "p_sharpen, on top of --augment; default: the preset's)",
     )
     parser.add_argument(
         "--distributed",

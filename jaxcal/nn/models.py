@@ -10,7 +10,7 @@ Backbone (the paper's, after He et al. 2016): torchvision's ResNet-34 — a 7x7/
 max pool, four stages of BasicBlocks ``[3, 4, 6, 3]`` with ``(1, 2, 4, 8) * width`` channels —
 without the final average pool. Attribute names mirror torchvision's state-dict keys
 (``conv1``, ``bn1``, ``layer1[0].conv1``, ``layer2[0].downsample_conv``...) so that
-:mod:`jaxcal.torch_convert` is a rename and a transpose. Padding is explicit and symmetric, as in
+:mod:`jaxcal.nn.torch_convert` is a rename and a transpose. Padding is explicit and symmetric, as in
 PyTorch (``"SAME"`` would pad stride-2 layers asymmetrically and break the weight conversion).
 ``width`` is 64 for ResNet-34 proper; smaller widths keep the depth and layout for fast tests and
 CPU training.
@@ -30,7 +30,8 @@ the smoke, cpu and paper presets share one architecture and a test at 32x96 chec
 
 Outputs are offsets from the training ranges' centres in units of the ranges' widths:
 ``f = centre_f + width_f * v_f``, so a freshly initialized network (``v`` near 0) predicts the
-middle of each range and the training loss (:func:`jaxcal.train`) measures errors as fractions
+middle of each range and the training loss (:func:`jaxcal.training.train`) measures errors as
+fractions
 of each range.
 
 DeepSup (the paper's network): branch 1 regresses ``(cx, cy)`` from ``layer3`` (stride 16),
@@ -57,7 +58,7 @@ by ``f**2`` — a product it must learn from L1 alone. ``"lam_image"`` regresses
 ``lam_image``), a log-scale map and its own attention, pooled the same way, and returns
 ``spread_NAME = width * SPREAD_AT_ZERO * exp(v)``: the scale ``b`` of a Laplace distribution of
 the error, in the parameter's units (its median absolute error is ``b ln 2``). The training
-(:func:`jaxcal.train.spread_losses`) fits it by the Laplace negative log-likelihood of the
+(:func:`jaxcal.training.train.spread_losses`) fits it by the Laplace negative log-likelihood of the
 value's error, the value itself keeping the paper's L1.
 """
 
@@ -72,7 +73,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from jaxcal import compilation, winograd
+from jaxcal.nn import compilation, winograd
 
 PARAMETER_NAMES = ("cx", "cy", "f", "lam")
 # The paper's training ranges (DESIGN.md); the offsets the heads predict are relative to these.
@@ -133,13 +134,13 @@ _he_fan_out = variance_scaling(2.0, "fan_out", "normal")
 
 
 class Conv(nnx.Conv):
-    """``nnx.Conv`` whose input goes through :func:`jaxcal.compilation.weight_gradient_input`
+    """``nnx.Conv`` whose input goes through :func:`jaxcal.nn.compilation.weight_gradient_input`
     (on CPU, XLA would otherwise recompute the input's BatchNorm and ReLU inside a slow
     transpose for the weight gradient). A padded 3x3 stride-1 convolution of 64-256 channels
     in float32 on CPU, on a large enough image, runs Winograd's algorithm
-    (:mod:`jaxcal.winograd`; differentiated, for the input's gradient too, the kernel's
+    (:mod:`jaxcal.nn.winograd`; differentiated, for the input's gradient too, the kernel's
     gradient being XLA's); after :func:`prepare_for_inference`, with its kernel transformed
-    once, from 64 to 512 channels (:data:`jaxcal.winograd.PREPARED_FEATURES`)."""
+    once, from 64 to 512 channels (:data:`jaxcal.nn.winograd.PREPARED_FEATURES`)."""
 
     def __call__(self, inputs: jax.Array) -> jax.Array:
         inputs = compilation.weight_gradient_input(inputs)
@@ -180,13 +181,13 @@ class Conv(nnx.Conv):
 
 
 class TransformedKernel(nnx.Variable):
-    """A convolution kernel's Winograd transform (``jaxcal.winograd.transformed_kernel``), made
+    """A convolution kernel's Winograd transform (``jaxcal.nn.winograd.transformed_kernel``), made
     once for inference by :func:`prepare_for_inference`; not a parameter, never trained."""
 
 
 def prepare_for_inference(model: nnx.Module) -> nnx.Module:
     """Transform, once, the kernels of ``model``'s convolutions that Winograd's algorithm may
-    evaluate (:data:`jaxcal.winograd.PREPARED_FEATURES`), so that no call remakes them; returns
+    evaluate (:data:`jaxcal.nn.winograd.PREPARED_FEATURES`), so that no call remakes them; returns
     ``model``, changed in place. Call it on final weights (an inference network: the
     ``Predictor`` does at load): evaluated, a convolution uses the kernel transformed here, even
     if ``kernel`` changed since; differentiated, it uses ``kernel`` alone."""

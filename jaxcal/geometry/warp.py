@@ -26,8 +26,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxcal.camera import PARAMETER_NAMES, Camera
-from jaxcal.distortion import MIN_DENOMINATOR, MIN_DISCRIMINANT
+from jaxcal.geometry.camera import PARAMETER_NAMES, Camera
+from jaxcal.geometry.distortion import MIN_DENOMINATOR, MIN_DISCRIMINANT
 
 # uint8 -> [0, 1]. XLA itself turns ``x / 255`` into ``x * (1 / 255)``; writing the product keeps
 # this module bit-identical to ``image.astype(jnp.float32) / 255`` computed by JAX.
@@ -192,7 +192,8 @@ def _output_grid(out_hw, camera: Camera):
     parameters ``(f_px, cx_px, cy_px)`` shaped ``(*S, 1, 1)``.
 
     Kept separable (a row and a column, broadcast on use): the maps below are written per
-    component rather than through the ``(..., 2)`` point functions of ``jaxcal.distortion``, whose
+    component rather than through the ``(..., 2)`` point functions of
+    ``jaxcal.geometry.distortion``, whose
     stack and ``|s|^2`` reduction XLA would materialize as full-size arrays."""
     height, width = out_hw
     f_px, cx_px, cy_px = (
@@ -222,7 +223,7 @@ def distortion_map(K_src, camera: Camera, out_hw):
     Returns:
       ``(x, y, valid)``, each ``(*S, h, w)``: source pixel coordinates, and ``False`` where the
       output pixel's ray is at or behind the image plane (``1 + lam |s_d|^2 <= 1e-6``, the same
-      pole as :func:`jaxcal.distortion.undistort_with_valid`).
+      pole as :func:`jaxcal.geometry.distortion.undistort_with_valid`).
     """
     x, y, (s_x, s_y), (f_px, cx_px, cy_px) = _output_grid(out_hw, camera)
     denominator = 1.0 + _lam(camera) * (s_x * s_x + s_y * s_y)
@@ -244,7 +245,7 @@ def undistortion_map(camera: Camera, hw):
 
     Returns ``(x, y, valid)``, each ``(*S, h, w)``; ``valid`` is ``False`` where pincushion
     ``lam > 0`` has no real root (there the point is placed on the boundary circle, ``2 s_u``,
-    finite, as :func:`jaxcal.distortion.distort` does)."""
+    finite, as :func:`jaxcal.geometry.distortion.distort` does)."""
     x, y, (s_x, s_y), (f_px, _, _) = _output_grid(hw, camera)
     discriminant = 1.0 - 4.0 * _lam(camera) * (s_x * s_x + s_y * s_y)
     valid = discriminant >= 0.0

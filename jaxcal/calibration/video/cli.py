@@ -1,5 +1,6 @@
 """``python -m jaxcal.calibrate --refine``: a sequence's aggregate refined by
-:func:`jaxcal.video.calibrate_video`, printed, and carried into the JSON and the exports.
+:func:`jaxcal.calibration.video.calibrate_video`, printed, and carried into the JSON and the
+exports.
 
 The aggregate (the single-frame estimate: the network's ``f``, the plumb lines' ``lam`` and
 principal point) becomes the refined camera (``f``, ``cx``, ``cy``, ``lam``, ``K``); what it was
@@ -30,7 +31,8 @@ def refines(asked: bool | None, n_frames: int, is_sequence: bool) -> bool:
 
 
 def rich_progress(bar):
-    """A ``progress(description, total) -> advance(n)`` of :func:`jaxcal.video.calibrate_video`
+    """A ``progress(description, total) -> advance(n)`` of
+    :func:`jaxcal.calibration.video.calibrate_video`
     on a ``rich.progress.Progress``: a bar per stage."""
 
     def stage(description: str, total: int | None):
@@ -41,12 +43,14 @@ def rich_progress(bar):
 
 
 def refine_aggregate(aggregate: dict, frames, records, *, progress=None) -> tuple[dict, object]:
-    """``aggregate`` with the camera :func:`jaxcal.video.calibrate_video` gives the ``frames``
-    (:class:`jaxcal.calibrate.Frame`s in order) that have a record, started from it; and the
+    """``aggregate`` with the camera :func:`jaxcal.calibration.video.calibrate_video` gives the
+    ``frames``
+    (:class:`jaxcal.calibration.calibrate.Frame`s in order) that have a record, started from it;
+    and the
     :class:`VideoCalibration`."""
-    from jaxcal.camera import Camera
-    from jaxcal.export import camera_record
-    from jaxcal.video.calibration import calibrate_video, check_one_camera
+    from jaxcal.calibration.export import camera_record
+    from jaxcal.calibration.video.calibration import calibrate_video, check_one_camera
+    from jaxcal.geometry.camera import Camera
 
     if aggregate.get("f") is None or aggregate.get("lam") is None:
         raise ValueError("--refine starts from a full camera: this method gives no f or lam")

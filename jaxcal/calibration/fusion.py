@@ -77,7 +77,7 @@ def network_log_spread(lam: float, lam_spread: float | None) -> float:
 def trusted_vanishing_focal(
     pairs, *, angles_deg=VANISHING_ANGLES_DEG, min_support: float = VANISHING_MIN_SUPPORT
 ) -> dict | None:
-    """The best-supported pair of :func:`jaxcal.baselines.lines.estimate_lambda`'s
+    """The best-supported pair of :func:`jaxcal.calibration.lines.estimate_lambda`'s
     ``vanishing_pairs`` whose two points both lie within ``angles_deg`` of the optical axis and
     have lines of ``min_support`` half-diagonals behind them; ``None`` if none does."""
     low, high = angles_deg
@@ -146,7 +146,7 @@ def fuse_with_lines(
     Returns a JSON-able dict: ``f`` and ``lam`` (fused), ``network_f``, ``network_lam``,
     ``vanishing_f`` (``None`` where no pair is trusted), ``lines_lam`` (``None`` where the view
     has too few curves), ``n_curves``, ``weight`` (the lines' in ``lam``; 0 where not fused)."""
-    from jaxcal.baselines.lines import estimate_lambda, lam_from_k_diag
+    from jaxcal.calibration.lines import estimate_lambda, lam_from_k_diag
 
     if not (math.isfinite(f) and f > 0):
         raise ValueError(f"f must be a positive finite focal length, got {f}")

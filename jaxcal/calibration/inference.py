@@ -24,8 +24,9 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
-from jaxcal import compilation, models, resolution
-from jaxcal.camera import PARAMETER_NAMES, Camera, aspect_crop_box, mirrored_cx
+from jaxcal.geometry.camera import PARAMETER_NAMES, Camera, aspect_crop_box, mirrored_cx
+from jaxcal.nn import compilation, models
+from jaxcal.synthesis import resolution
 from jaxcal.validation import as_rgb_batch
 
 DEFAULT_CHECKPOINT = pathlib.Path(__file__).resolve().parent / "assets" / "model.safetensors"
@@ -112,7 +113,7 @@ def network_input(
 ) -> jnp.ndarray:
     """``(B, H, W, 3)`` uint8 or float in [0, 1] -> the network's ``(B, h, w, 3)`` float32:
     centre-crop to ``net_hw``'s aspect, resize, and blur to ``input_blur`` pixels as in the
-    network's training (``TrainConfig.input_blur``, :mod:`jaxcal.resolution`)."""
+    network's training (``TrainConfig.input_blur``, :mod:`jaxcal.synthesis.resolution`)."""
     (x0, y0), (crop_h, crop_w) = aspect_crop_box(images.shape[1:3], net_hw)
     crop = images[:, y0 : y0 + crop_h, x0 : x0 + crop_w]
     if crop.dtype == jnp.uint8:
@@ -123,7 +124,8 @@ def network_input(
 
 def mirror_averaged(model, x: jnp.ndarray) -> dict:
     """The network's outputs on ``x (B, h, w, 3)`` averaged with its outputs on the mirrored
-    images, the mirror's ``cx`` mapped back (:func:`jaxcal.camera.mirrored_cx`; ``f``, ``cy``,
+    images, the mirror's ``cx`` mapped back (:func:`jaxcal.geometry.camera.mirrored_cx`; ``f``,
+    ``cy``,
     ``lam`` are mirror-invariant): a prediction that mirroring the input mirrors exactly, and
     the mean of two looks at each image."""
     n = x.shape[0]
@@ -266,7 +268,7 @@ def padded_batches(images, batch: int):
 
 def camera_rows(camera: Camera, count: int) -> np.ndarray:
     """The first ``count`` estimates of a batched ``camera`` as ``(count, 4)`` float64 rows in
-    :data:`jaxcal.camera.PARAMETER_NAMES` order ``(f, cx, cy, lam)``."""
+    :data:`jaxcal.geometry.camera.PARAMETER_NAMES` order ``(f, cx, cy, lam)``."""
     return np.stack([np.asarray(getattr(camera, n), np.float64) for n in PARAMETER_NAMES], 1)[
         :count
     ]
@@ -356,7 +358,7 @@ def focal_edge(f: float, focal_range: tuple[float, float], margin: float = FOCAL
 def load_predictor(checkpoint=None, *, mirror: bool = True) -> Predictor | EnsemblePredictor:
     """A :class:`Predictor` from a training workdir, an orbax checkpoint or an exported
     ``.safetensors`` model (an :class:`EnsemblePredictor` from an ensemble file,
-    ``python -m jaxcal.checkpoints ensemble``); ``None`` loads the model shipped in the package.
+    ``python -m jaxcal.nn.checkpoints ensemble``); ``None`` loads the model shipped in the package.
     ``mirror`` (default) averages each prediction with the mirrored image's
     (:func:`mirror_averaged`: lower ``lam`` and ``f`` errors for the shipped model,
     experiments/calibration/README.md) at twice the network's work; ``False`` gives the network
@@ -364,7 +366,7 @@ def load_predictor(checkpoint=None, *, mirror: bool = True) -> Predictor | Ensem
 
     The predictor takes RGB images (``cv2.imread`` gives BGR: convert first), ``uint8`` or
     float in ``[0, 1]``; anything else is a ``ValueError`` before the network runs."""
-    from jaxcal.checkpoints import load_models_for_inference
+    from jaxcal.nn.checkpoints import load_models_for_inference
 
     if checkpoint is None:
         if not DEFAULT_CHECKPOINT.is_file():
@@ -374,7 +376,7 @@ def load_predictor(checkpoint=None, *, mirror: bool = True) -> Predictor | Ensem
                 "(--checkpoint DIR)"
             )
         checkpoint = DEFAULT_CHECKPOINT
-    from jaxcal.checkpoints import read_measurements
+    from jaxcal.nn.checkpoints import read_measurements
 
     loaded = load_models_for_inference(checkpoint)
     measurements = read_measurements(checkpoint)
@@ -458,7 +460,7 @@ def aggregate_records(
     :func:`spread`. ``method`` ("median" | "huber") chooses which one is the aggregate itself;
     the other is its ``alternative``.
     A parameter unknown (``None``) in any frame stays unknown. Returns the JSON ``aggregate``."""
-    from jaxcal.export import calibration_record
+    from jaxcal.calibration.export import calibration_record
 
     if method not in _ESTIMATORS:
         raise ValueError(f"aggregate method must be one of {sorted(_ESTIMATORS)}, got {method!r}")

@@ -41,7 +41,7 @@ import cv2
 import numpy as np
 from scipy import optimize
 
-from jaxcal.camera import Camera
+from jaxcal.geometry.camera import Camera
 
 # A pole at 1 + k |q|^2 = 0: keep the search this far inside the admissible range.
 _POLE_MARGIN = 0.02
@@ -56,6 +56,10 @@ _MIN_SIDE = 16
 # Curves per block of the pairwise collinearity tests (_merge_collinear): memory ~ 40 B x block x
 # curves.
 _MERGE_BLOCK = 512
+# A sequence's plumb lines are pooled into one fit only from this many straight curves on
+# (fewer left the principal point further off than the network's median on rendered drives:
+# experiments/slam/README.md, "How many frames the plumb lines need").
+MIN_POOLED_CURVES = 300
 
 
 def _grayscale(image: np.ndarray) -> np.ndarray:
@@ -638,7 +642,8 @@ def estimate_lambda(
       ``n_candidates``, ``n_points``, ``residual_px`` (rms line residual of the kept curves),
       ``method``; with ``vanishing_points``, ``vanishing_pairs`` too: every orthogonal pair of
       dominant vanishing points as ``{"f", "angles_deg", "support"}`` (``f`` is the
-      best-supported pair's; :func:`jaxcal.fusion.trusted_vanishing_focal` says which pairs fix
+      best-supported pair's; :func:`jaxcal.calibration.fusion.trusted_vanishing_focal` says which
+      pairs fix
       ``f`` well).
 
     Raises:

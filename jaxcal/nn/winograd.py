@@ -17,8 +17,8 @@ layer measured: 14.5 against 16.1 ms for a 128-channel layer of a 128x384 batch 
 (XLA 21.6), 11.4 against 13.7 at 256 channels (21.0), and at 64 channels F(2x2) only tied XLA's
 convolution where F(4x4) gained 13 %. The layer ranges (:data:`MIN_FEATURES`,
 :data:`MAX_FEATURES`, :data:`MIN_BLOCKS`) are where it gained, measured layer by layer. An
-inference network transforms its kernels once (``jaxcal.models.prepare_for_inference``, which
-``jaxcal.inference.Predictor`` calls at load; :func:`conv3x3_prepared`), and then the
+inference network transforms its kernels once (``jaxcal.nn.models.prepare_for_inference``, which
+``jaxcal.calibration.inference.Predictor`` calls at load; :func:`conv3x3_prepared`), and then the
 512-channel layers gain as well (:data:`PREPARED_FEATURES`, :data:`MIN_PREPARED_BLOCKS`); their
 transformed kernels take 2.25 times the kernels' memory (36 / 16 more than F(2x2)'s).
 
@@ -203,7 +203,7 @@ conv3x3.defvjp(_conv3x3_forward, _conv3x3_backward)
 @jax.custom_vjp
 def conv3x3_prepared(x: jax.Array, kernel: jax.Array, transformed: jax.Array) -> jax.Array:
     """:func:`conv3x3` with the kernel's :func:`transformed_kernel` made beforehand (an
-    inference network's, once at load: ``jaxcal.models.prepare_for_inference``). Differentiated,
+    inference network's, once at load: ``jaxcal.nn.models.prepare_for_inference``). Differentiated,
     its gradients are :func:`conv3x3`'s, from ``kernel``; ``transformed`` gets none."""
     return winograd_conv3x3(x, kernel, transformed)
 

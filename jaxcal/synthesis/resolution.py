@@ -23,7 +23,7 @@ import math
 import jax
 import jax.numpy as jnp
 
-from jaxcal.augment import gaussian_blur
+from jaxcal.synthesis.augment import gaussian_blur
 
 # Gaussian-equivalent blur of one pixel of a source (an area-averaged render, a photograph's
 # demosaiced pixel), in source pixels.

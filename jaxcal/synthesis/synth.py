@@ -3,7 +3,7 @@
 A batch of calibrated pinhole images (``K_src`` known, no distortion) becomes a batch of images
 seen by random cameras ``(f, cx, cy, lam)`` in the paper's ranges, with the cameras as labels in
 the normalized convention of the *output* image (DESIGN.md). Distortion, crop and resize are one
-pull warp (:func:`jaxcal.warp.distortion_map`).
+pull warp (:func:`jaxcal.geometry.warp.distortion_map`).
 
 Feasibility: no output pixel may sample outside its source. ``cx``, ``cy`` and ``lam`` are drawn
 uniformly; the smallest feasible ``f`` for them is computed in closed form
@@ -12,7 +12,7 @@ When even the largest ``f`` is infeasible, ``lam`` is shrunk towards 0 to the st
 distortion that fits at that ``f`` (:func:`min_feasible_lam`). ``draw="f_first"`` orders it the
 other way: ``f`` uniform first, then ``lam`` on its feasible part, which keeps wide cameras as
 common as narrow ones. docs/synthesis.md derives the rule and measures how far the resulting
-labels are from uniform; ``python -m jaxcal.synth`` reproduces those figures.
+labels are from uniform; ``python -m jaxcal.synthesis.synth`` reproduces those figures.
 
 Everything under :func:`synthesize` is pure ``jnp`` (``out_hw``, ``ranges`` and ``variants`` are
 static): it runs inside ``jit`` on CPU and GPU and is reproducible from the key.
@@ -29,8 +29,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxcal.camera import Camera, mirrored_cx
-from jaxcal.warp import (
+from jaxcal.geometry.camera import Camera, mirrored_cx
+from jaxcal.geometry.warp import (
     _is_concrete,
     check_hw,
     check_image,
@@ -278,7 +278,8 @@ def check_camera_draw(draw: str, ranges: SynthesisRanges) -> None:
 
 def random_mirror(key, images, cx, p: float):
     """Mirror each image of ``images (N, h, w, C)`` left-right with probability ``p``; its label
-    ``cx (N,)`` (``cx_px / w``) follows (:func:`jaxcal.camera.mirrored_cx`); ``f``, ``cy`` and
+    ``cx (N,)`` (``cx_px / w``) follows (:func:`jaxcal.geometry.camera.mirrored_cx`); ``f``, ``cy``
+    and
     ``lam`` do not change. A mirrored street is another plausible street (traffic on the other
     side): twice the scenes for nothing."""
     flip = jax.random.bernoulli(key, p, (images.shape[0],))
@@ -325,7 +326,7 @@ def synthesize(
         :func:`box_downsample`. ``1`` samples each output pixel once (bilinear, the paper's
         warp): where the camera is wider than the source's pixels allow, the output aliases,
         and how much depends on ``f``: a cue to ``f`` that antialiased inputs (a photograph
-        area-resized to the network's size, :mod:`jaxcal.inference`) do not have.
+        area-resized to the network's size, :mod:`jaxcal.calibration.inference`) do not have.
       draw: static: which of ``lam`` and ``f`` is drawn uniformly first (:func:`sample_cameras`).
 
     Returns:
@@ -496,7 +497,7 @@ def _save_figure(path, K_src, src_hw, *, out_hw, ranges, key, draw="lam_first"):
 
 def main(argv=None):
     parser = argparse.ArgumentParser(
-        prog="python -m jaxcal.synth",
+        prog="python -m jaxcal.synthesis.synth",
         description="How far the sampled labels are from uniform (default: a KITTI source).",
     )
     parser.add_argument("--n", type=int, default=200_000, help="labels to sample")

@@ -42,7 +42,7 @@ import numpy as np
 from jaxcal.validation import write_text_atomic
 
 if TYPE_CHECKING:  # jax loads only when a camera is built: `--help` stays fast
-    from jaxcal.camera import Camera
+    from jaxcal.geometry.camera import Camera
 
 SCHEMA_VERSION = 1
 EXPORT_FORMATS = ("opencv", "orbslam2", "orbslam3", "colmap")
@@ -67,7 +67,8 @@ _INTRINSICS = {
     "K": {"anyOf": [_MATRIX3, {"type": "null"}]},
 }
 # Per-parameter standard deviations of an estimate where known (a network with spread heads,
-# jaxcal.inference.Predictor.estimate), in the normalized convention; null where unknown.
+# jaxcal.calibration.inference.Predictor.estimate), in the normalized convention; null where
+# unknown.
 _STD = {
     "type": "object",
     "properties": {
@@ -96,7 +97,7 @@ _IMAGE = {
             },
         },
         "std": _STD,
-        # Where the evidence disagrees or is thin (jaxcal.fusion.evidence_warnings).
+        # Where the evidence disagrees or is thin (jaxcal.calibration.fusion.evidence_warnings).
         "warnings": {"type": "array", "items": {"type": "string"}},
     },
 }
@@ -258,7 +259,7 @@ def pixel_K(hw: tuple[int, int], f, cx, cy) -> list[list[float]] | None:
     """The pixel intrinsic matrix as nested lists (``None`` when ``f`` is unknown)."""
     if f is None:
         return None
-    from jaxcal.camera import Camera
+    from jaxcal.geometry.camera import Camera
 
     f_px, cx_px, cy_px = Camera(float(f), float(cx), float(cy), 0.0).pixel_params(hw)
     return [[f_px, 0.0, cx_px], [0.0, f_px, cy_px], [0.0, 0.0, 1.0]]
@@ -298,7 +299,7 @@ def camera_from_record(record: dict, *, source: str = "calibration") -> tuple[Ca
     for key in ("f", "lam"):
         if record.get(key) is None:
             raise ValueError(f"{source}: {key} is unknown (null), so there is no full camera")
-    from jaxcal.camera import Camera
+    from jaxcal.geometry.camera import Camera
 
     camera = Camera(*(float(record[key]) for key in ("f", "cx", "cy", "lam")))
     return camera, (int(record["height"]), int(record["width"]))

@@ -29,13 +29,12 @@ every pixel valid (what :func:`jaxcal.synthesize` returns); the output is ``floa
 the config static, and a pure function of the key. Transforms with probability 0 are not even
 traced, and :meth:`AugmentConfig.none` is exactly the identity.
 
-docs/augment.md shows examples (``python -m jaxcal.augment --figure FILE``) and the checks
+docs/augment.md shows examples (``python -m jaxcal.demo --augment-sheet FILE``) and the checks
 against OpenCV's JPEG codec.
 """
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import functools
 import math
@@ -44,7 +43,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from jaxcal.warp import UINT8_TO_UNIT, check_image
+from jaxcal.geometry.warp import UINT8_TO_UNIT, check_image
 
 # The strongest blurs a config may ask for; kernel sizes follow statically from the config (a
 # Gaussian is truncated at 3 sigma).
@@ -787,72 +786,3 @@ def showcase(planes) -> dict:
         "chroma noise": chroma_noise(key, planes, sigma=config.chroma_noise),
         f"JPEG q{config.jpeg_quality[0]}": jpeg_compress(planes, config.jpeg_quality[0]),
     }
-
-
-def _tile(planes_or_image, label: str, *, zoom: int = 1) -> np.ndarray:
-    import cv2
-
-    image = np.asarray(planes_or_image)
-    if image.shape[0] == 3:
-        image = np.moveaxis(image, 0, -1)
-    tile = np.round(np.clip(image, 0.0, 1.0) * 255).astype(np.uint8)
-    if zoom > 1:
-        tile = np.repeat(np.repeat(tile, zoom, axis=0), zoom, axis=1)
-    tile = np.ascontiguousarray(tile)
-    (text_w, text_h), _ = cv2.getTextSize(label, cv2.FONT_HERSHEY_SIMPLEX, 0.42, 1)
-    cv2.rectangle(tile, (0, 0), (text_w + 8, text_h + 8), (0, 0, 0), -1)
-    cv2.putText(
-        tile, label, (4, text_h + 3), cv2.FONT_HERSHEY_SIMPLEX, 0.42, (255, 255, 0), 1, cv2.LINE_AA
-    )
-    return tile
-
-
-def contact_sheet(seed: int = 0, *, hw=(128, 384), columns: int = 3, draws: int = 3):
-    """The built-in calibrated image synthesized to ``columns`` random cameras at ``hw`` (top
-    row), each augmented ``draws`` times with the default config (rows below), then a grid of
-    2x zoomed crops with each transform alone at its strongest default. Returns ``uint8 RGB``."""
-    from jaxcal.demo import builtin_image
-    from jaxcal.synth import synthesize
-
-    source, K, _ = builtin_image()
-    key_synth, key_augment = jax.random.split(jax.random.key(seed))
-    images, _ = synthesize(key_synth, source[None], K, hw, variants=columns)
-    rows = [[_tile(image, "synthesized") for image in images]]
-    for draw in range(draws):
-        augmented = augment(jax.random.fold_in(key_augment, draw), images)
-        rows.append([_tile(image, f"augmented, draw {draw + 1}") for image in augmented])
-    top = np.concatenate([np.concatenate(row, axis=1) for row in rows], axis=0)
-    height, width = hw
-    crop_h, crop_w = height // 2, width // 4
-    y0, x0 = height // 4, (width - crop_w) // 2
-    crop = jnp.moveaxis(images[0, y0 : y0 + crop_h, x0 : x0 + crop_w], -1, 0)
-    tiles = [_tile(planes, label, zoom=2) for label, planes in showcase(crop).items()]
-    per_row = top.shape[1] // tiles[0].shape[1]
-    tiles += [np.zeros_like(tiles[0])] * (-len(tiles) % per_row)
-    grid = [np.concatenate(tiles[i : i + per_row], axis=1) for i in range(0, len(tiles), per_row)]
-    grid = np.concatenate(grid, axis=0)
-    grid = np.pad(grid, ((0, 0), (0, top.shape[1] - grid.shape[1]), (0, 0)))
-    return np.concatenate([top, np.full((6, top.shape[1], 3), 255, np.uint8), grid], axis=0)
-
-
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="python -m jaxcal.augment",
-        description="Write a before/after contact sheet of the photometric augmentation.",
-    )
-    parser.add_argument("--figure", required=True, help="output PNG")
-    parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--hw", type=int, nargs=2, default=(128, 384), metavar=("H", "W"))
-    args = parser.parse_args(argv)
-    import cv2
-
-    sheet = contact_sheet(args.seed, hw=tuple(args.hw))
-    bgr = cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR)
-    if not cv2.imwrite(args.figure, bgr, [cv2.IMWRITE_PNG_COMPRESSION, 9]):
-        parser.error(f"could not write {args.figure}")
-    print(f"wrote {args.figure} ({sheet.shape[1]}x{sheet.shape[0]})")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
