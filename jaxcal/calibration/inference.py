@@ -29,7 +29,7 @@ from jaxcal.nn import compilation, models
 from jaxcal.synthesis import resolution
 from jaxcal.validation import as_rgb_batch
 
-DEFAULT_CHECKPOINT = pathlib.Path(__file__).resolve().parent / "assets" / "model.safetensors"
+DEFAULT_CHECKPOINT = pathlib.Path(__file__).resolve().parents[1] / "assets" / "model.safetensors"
 # A crop smaller than this on its shorter side holds too little image to calibrate.
 MIN_CROP_SIDE = 16
 # The paper calibrates a video by the median over its first 100 frames.
