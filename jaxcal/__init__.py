@@ -24,6 +24,8 @@ _EXPORTS = {
     "sample_cameras": "jaxcal.synthesis.synth",
     "synthesize": "jaxcal.synthesis.synth",
     "load_predictor": "jaxcal.calibration.inference",
+    "Calibration": "jaxcal.calibration.result",
+    "calibrate_images": "jaxcal.calibration.pipeline",
     "fuse_with_lines": "jaxcal.calibration.fusion",
     "calibrate_video": "jaxcal.calibration.video.calibration",
     "VideoCalibration": "jaxcal.calibration.video.calibration",

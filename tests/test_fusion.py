@@ -213,7 +213,7 @@ def test_evidence_warnings_name_each_disagreement_and_are_silent_otherwise():
 
 
 def test_a_record_with_warnings_is_a_valid_document():
-    from jaxcal.calibration import calibrate, export
+    from jaxcal.calibration import calibrate, export, pipeline
 
     record = {
         "path": "a.png",
@@ -223,7 +223,7 @@ def test_a_record_with_warnings_is_a_valid_document():
             "n_curves": 7, "weight": 0.0,
         },
     }  # fmt: skip
-    record = calibrate.with_warnings(record)
+    record = pipeline.with_warnings(record)
     document = export.calibration_document([record], checkpoint="x", method="fused")
     assert document["images"][0]["warnings"]
     assert calibrate.warning_lines([record], None)[0].startswith("warning: a.png: lam -0.710")

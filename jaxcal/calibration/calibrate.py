@@ -52,12 +52,20 @@ import glob
 import math
 import os
 import sys
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 
 from jaxcal.calibration.export import EXPORT_FORMATS
+from jaxcal.calibration.pipeline import (
+    METHODS,
+    NETWORK_METHODS,
+    Frame,
+    InputError,
+    lines_records,
+    network_records,
+    plumb_line_aggregate,
+)
 from jaxcal.calibration.video import cli as video_cli
 
 IMAGE_SUFFIXES = frozenset(
@@ -66,27 +74,15 @@ IMAGE_SUFFIXES = frozenset(
 VIDEO_SUFFIXES = frozenset(
     {".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv", ".flv", ".ts"}
 )
-METHODS = ("network", "fused", "lines", "lines+ovp")
-NETWORK_METHODS = ("network", "fused")
 DEFAULT_FPS = 30.0
 # Frames shown one line each on the terminal; beyond this only the summary.
 _LISTED_FRAMES = 20
-
-
-class InputError(ValueError):
-    """An input that cannot be read or calibrated (skippable with ``--skip-errors``)."""
 
 
 @dataclasses.dataclass(frozen=True)
 class Source:
     path: Path
     kind: str  # "image" | "video"
-
-
-@dataclasses.dataclass(frozen=True)
-class Frame:
-    name: str  # the image's path, or "VIDEO#frame=N"
-    image: np.ndarray  # (H, W, 3) uint8 RGB
 
 
 # ---- inputs ---------------------------------------------------------------------------------
@@ -213,128 +209,6 @@ def iter_frames(sources: list[Source], *, every: int, max_frames: int | None, on
 
 
 # ---- estimators -------------------------------------------------------------------------
-
-
-def _fused_record(image: np.ndarray, record: dict) -> dict:
-    """A network ``record`` of ``image`` with the image's straight lines fused in
-    (:func:`jaxcal.calibration.fusion.fuse_with_lines`: ``lam`` always, ``f`` where the vanishing
-    points
-    are trusted; ``K`` is rebuilt from the fused camera)."""
-    from jaxcal.calibration.export import calibration_record
-    from jaxcal.calibration.fusion import fuse_with_lines, fused_std, network_log_spread
-
-    lam_std = (record.get("std") or {}).get("lam")
-    spread = network_log_spread(record["lam"], None if lam_std is None else lam_std / SQRT2)
-    fusion = fuse_with_lines(
-        image, *(record[name] for name in ("f", "cx", "cy", "lam")), network_spread=spread
-    )
-    fused = calibration_record(
-        image.shape[:2], f=fusion["f"], cx=record["cx"], cy=record["cy"], lam=fusion["lam"]
-    )
-    kept = ("network_f", "vanishing_f", "network_lam", "lines_lam", "n_curves", "weight")
-    result = {**record, **fused, "fusion": {key: fusion[key] for key in kept}}
-    std = fused_std(record, fusion, spread)
-    if std is not None:
-        result["std"] = std
-    return with_warnings(result)
-
-
-def with_warnings(record: dict, *, fused: bool = True) -> dict:
-    """``record`` with ``warnings`` where it has any: a fused record's
-    (:func:`jaxcal.calibration.fusion.evidence_warnings`, its spreads' included), a network record's
-    spreads' alone (:func:`jaxcal.calibration.fusion.spread_warnings`)."""
-    from jaxcal.calibration.fusion import evidence_warnings, spread_warnings
-
-    warnings = evidence_warnings(record) if fused else spread_warnings(record)
-    return {**record, "warnings": warnings} if warnings else record
-
-
-# A Laplace error of scale b has the standard deviation sqrt(2) b.
-SQRT2 = 2.0**0.5
-
-
-def estimate_batch(predictor, images: list[np.ndarray]):
-    """``(cameras, spreads)`` of a batch: the predictor's Laplace scales where it has spread
-    heads (:meth:`jaxcal.calibration.inference.Predictor.estimate`), else ``None``."""
-    batch = np.stack(images)
-    if getattr(predictor, "has_spread", False):
-        return predictor.estimate(batch)
-    return predictor(batch), None
-
-
-def _network_records(
-    predictor, frames: Iterator[Frame], *, batch_size: int, on_error, fuse: bool = False
-):
-    """The JSON record of every frame, predicted in batches of equal-shaped frames (``fuse``:
-    with ``lam`` fused with the frame's plumb lines, :func:`_fused_record`).
-
-    Full batches have ``batch_size`` frames and the rest go one by one, so each image shape
-    compiles the network at most twice."""
-    from jaxcal.calibration.export import camera_record
-    from jaxcal.calibration.inference import check_image_size
-
-    pending: list[Frame] = []
-
-    def flush(batch: list[Frame]):
-        sizes = [batch_size] * (len(batch) // batch_size) + [1] * (len(batch) % batch_size)
-        start = 0
-        for size in sizes:
-            group = batch[start : start + size]
-            start += size
-            cameras, spreads = estimate_batch(predictor, [frame.image for frame in group])
-            fields = [np.asarray(getattr(cameras, n)) for n in ("f", "cx", "cy", "lam")]
-            for i, frame in enumerate(group):
-                camera = type(cameras)(*(values[i] for values in fields))
-                record = {"path": frame.name, **camera_record(frame.image.shape[:2], camera)}
-                if spreads is not None:
-                    record["std"] = {
-                        n: SQRT2 * float(np.asarray(getattr(spreads, n))[i])
-                        for n in ("f", "cx", "cy", "lam")
-                    }
-                yield (
-                    _fused_record(frame.image, record)
-                    if fuse
-                    else with_warnings(record, fused=False)
-                )
-
-    for frame in frames:
-        try:
-            check_image_size(frame.image.shape[:2], predictor.net_hw, frame.name)
-        except ValueError as error:
-            on_error(frame.name, InputError(str(error)))
-            continue
-        if pending and pending[0].image.shape != frame.image.shape:
-            yield from flush(pending)
-            pending = []
-        pending.append(frame)
-        if len(pending) == batch_size:
-            yield from flush(pending)
-            pending = []
-    yield from flush(pending)
-
-
-def _lines_records(frames: Iterator[Frame], *, method: str, focal: float | None, on_error):
-    """The JSON record of the plumb-line estimator for every frame; ``f`` is the one ``lam`` is
-    in units of (``--focal``, else the vanishing points'), or unknown."""
-    from jaxcal.calibration.export import calibration_record
-    from jaxcal.calibration.lines import estimate_lambda
-
-    for frame in frames:
-        try:
-            result = estimate_lambda(frame.image, f=focal, vanishing_points=method == "lines+ovp")
-        except ValueError as error:
-            on_error(frame.name, InputError(f"{frame.name}: {error}"))
-            continue
-        extra = {k: result[k] for k in ("k_diag", "n_curves", "residual_px")}
-        record = calibration_record(
-            frame.image.shape[:2],
-            f=result["f_for_lam"],
-            cx=result["cx"],
-            cy=result["cy"],
-            lam=result["lam"],
-            **extra,
-        )
-        yield {"path": frame.name, **record}
 
 
 def record_camera(record: dict):
@@ -705,7 +579,7 @@ def _calibrate_all(args, sources, predictor, errors, progress, *, limit=None) ->
     """The JSON record of every readable input frame, in order (the first ``limit`` only)."""
     frames = iter_frames(sources, every=args.every, max_frames=args.max_frames, on_error=errors)
     if predictor is not None:
-        estimates = _network_records(
+        estimates = network_records(
             predictor,
             frames,
             batch_size=args.batch_size,
@@ -713,7 +587,7 @@ def _calibrate_all(args, sources, predictor, errors, progress, *, limit=None) ->
             fuse=args.method == "fused",
         )
     else:
-        estimates = _lines_records(frames, method=args.method, focal=args.focal, on_error=errors)
+        estimates = lines_records(frames, method=args.method, focal=args.focal, on_error=errors)
     records = []
     for record in estimates:
         records.append(record)
@@ -724,26 +598,6 @@ def _calibrate_all(args, sources, predictor, errors, progress, *, limit=None) ->
     if not records:
         raise ValueError("no input could be calibrated" + _skipped_note(errors))
     return records
-
-
-def plumb_line_aggregate(aggregate: dict, frames) -> dict:
-    """``aggregate`` with ``lam`` and the principal point of one plumb-line fit to ``frames``
-    (the images it was aggregated over); ``f`` stays. The fit is kept under ``distortion``."""
-    from jaxcal.calibration.export import calibration_record
-    from jaxcal.calibration.lines import estimate_lambda_frames
-
-    if aggregate.get("f") is None:
-        raise ValueError("the aggregate has no focal length to express the plumb lines' lam in")
-    fit = estimate_lambda_frames(frames, f=aggregate["f"])
-    hw = (aggregate["height"], aggregate["width"])
-    camera = calibration_record(hw, f=aggregate["f"], cx=fit["cx"], cy=fit["cy"], lam=fit["lam"])
-    kept = ("method", "k_diag", "n_frames", "frames_with_curves", "n_curves", "residual_px")
-    network = {name: aggregate[name] for name in ("cx", "cy", "lam")}
-    return {
-        **aggregate,
-        **camera,
-        "distortion": {key: fit[key] for key in kept} | {"network": network},
-    }
 
 
 def _pools_lines(args) -> bool:
