@@ -10,8 +10,9 @@ and 64; its four stages at 1/4 to 1/32 of the input) at batches 1, 8 and 40, two
 
 Each shape's two contenders are timed side by side by :func:`measure.measure`; the ratio is
 Winograd's throughput over XLA's with its 90 % interval. From the table, per job, the smallest
-block count (:func:`jaxcal.winograd.output_blocks`) at and above which Winograd's algorithm is
-never slower, within the feature range where it wins: the thresholds
+block count (:func:`jaxcal.winograd.output_blocks`) at and above which no shape in jaxcal's
+feature range with at least half its blocks inside the image
+(:func:`jaxcal.winograd.tile_fill`) is conclusively more than 5 % slower: the thresholds
 :data:`jaxcal.winograd.MIN_BLOCKS` and :data:`~jaxcal.winograd.MIN_PREPARED_BLOCKS` are these.
 Raw record: ``benchmarks/results/winograd/LABEL.json``, table in ``LABEL.md``.
 
@@ -21,6 +22,7 @@ Raw record: ``benchmarks/results/winograd/LABEL.json``, table in ``LABEL.md``.
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import time
 from pathlib import Path
@@ -35,6 +37,7 @@ import measure  # noqa: E402
 STAGE_STRIDES = (4, 8, 16, 32)
 MIN_CHANNELS = 32  # narrower layers are far outside Winograd's range
 BATCHES = (1, 8, 40)  # the sweep's; 16 lies between 8 and 40 in blocks
+TOLERANCE = 0.05  # a threshold admits no shape conclusively slower than this
 
 
 def layer_shapes() -> list[tuple[int, int, int, int]]:
@@ -92,15 +95,46 @@ def measure_shape(shape, job, max_seconds) -> dict:
     return {"shape": shape, "job": job, "blocks": winograd.output_blocks(shape), **record}
 
 
-def min_blocks(rows, job, low, high) -> int | None:
-    """The smallest measured block count at and above which every shape of ``job`` with
-    ``low``-``high`` channels ran at least as fast through Winograd's algorithm (``None``: no
-    such count)."""
-    rows = [r for r in rows if r["job"] == job and low <= r["shape"][3] <= high]
+def min_blocks(rows, job, low, high, min_fill) -> int | None:
+    """The smallest measured block count at and above which every conclusive shape of ``job``
+    with ``low``-``high`` channels and at least ``min_fill`` of its blocks inside the image ran
+    through Winograd's algorithm no more than :data:`TOLERANCE` slower than XLA's convolution,
+    within its interval (``None``: no such count)."""
+    from jaxcal import winograd
+
+    rows = [
+        r for r in rows
+        if r["job"] == job and low <= r["shape"][3] <= high and r["ratios"][0]["conclusive"]
+        and winograd.tile_fill(r["shape"]) >= min_fill
+    ]  # fmt: skip
     for blocks in sorted({r["blocks"] for r in rows}):
-        if all(r["ratios"][0]["value"] >= 1.0 for r in rows if r["blocks"] >= blocks):
+        if all(r["ratios"][0]["high"] >= 1 - TOLERANCE for r in rows if r["blocks"] >= blocks):
             return blocks
     return None
+
+
+def thresholds(rows) -> dict:
+    """Per job, the block threshold :func:`min_blocks` reads off ``rows`` in jaxcal's feature
+    range and tile fill."""
+    from jaxcal import winograd
+
+    ranges = {"inference": winograd.PREPARED_FEATURES,
+              "train": (winograd.MIN_FEATURES, winograd.MAX_FEATURES)}  # fmt: skip
+    jobs = sorted({r["job"] for r in rows})
+    return {job: min_blocks(rows, job, *ranges[job], winograd.MIN_TILE_FILL) for job in jobs}
+
+
+def write_summary(label, rows) -> Path:
+    chosen = thresholds(rows)
+    path = measure.RESULTS / "winograd" / f"{label}.md"
+    text = (
+        f"# Winograd / XLA by layer, {label}\n\n{table(rows)}\n\n"
+        f"Smallest block count from which no shape (tile fill >= 0.5, jaxcal's feature ranges) "
+        f"is conclusively more than {TOLERANCE:.0%} slower through Winograd's algorithm: "
+        f"{chosen}\n"
+    )
+    path.write_text(text)
+    return path
 
 
 def table(rows) -> str:
@@ -117,8 +151,13 @@ def main(argv=None):
     parser.add_argument("--label", default=time.strftime("%Y-%m-%d"))
     parser.add_argument("--jobs", nargs="+", default=["inference", "train"])
     parser.add_argument("--max-seconds", type=float, default=8.0, help="timing budget per shape")
+    parser.add_argument("--summarize", action="store_true", help="re-read LABEL's record")
     args = parser.parse_args(argv)
-    from jaxcal import allocator, winograd
+    if args.summarize:
+        record = json.loads((measure.RESULTS / "winograd" / f"{args.label}.json").read_text())
+        print(write_summary(args.label, record["rows"]).read_text())
+        return 0
+    from jaxcal import allocator
 
     allocator.tune()
     rows = []
@@ -126,15 +165,9 @@ def main(argv=None):
         for shape in layer_shapes():
             rows.append(measure_shape(shape, job, args.max_seconds))
             print(table(rows[-1:]).splitlines()[-1], flush=True)
-    ranges = {"inference": winograd.PREPARED_FEATURES, "train": (winograd.MIN_FEATURES,
-              winograd.MAX_FEATURES)}  # fmt: skip
-    chosen = {job: min_blocks(rows, job, *ranges[job]) for job in args.jobs}
-    record = {"environment": measure.environment(), "rows": rows, "min_blocks": chosen,
-              "feature_ranges": ranges}  # fmt: skip
-    path = measure.write_record("winograd", args.label, record)
-    text = f"# Winograd / XLA by layer, {args.label}\n\n{table(rows)}\n\nmin blocks: {chosen}\n"
-    path.with_suffix(".md").write_text(text)
-    print(text)
+    record = {"environment": measure.environment(), "rows": rows}
+    measure.write_record("winograd", args.label, record)
+    print(write_summary(args.label, rows).read_text())
     return 0
 
 

@@ -170,11 +170,7 @@ class Conv(nnx.Conv):
             self.winograd_shaped()
             and len(dtypes) == 1
             and winograd.applies(
-                self.in_features,
-                self.out_features,
-                inputs.dtype,
-                winograd.output_blocks(inputs.shape),
-                prepared=prepared,
+                self.in_features, self.out_features, inputs.dtype, inputs.shape, prepared=prepared
             )
         )
 

@@ -43,22 +43,19 @@ import jax.numpy as jnp
 import numpy as np
 from jax import lax
 
-# Measured layer by layer (2-core x86, F(4x4, 3x3), the C heap tuned by jaxcal.allocator;
-# ResNet-34's layers at 128x384, batch 16, and at 320x960, batch 4), against XLA's convolution:
-# forward and input's gradient 1.6-2.1x as fast at 128 and 256 channels, 1.1-1.3x at 64; with the
-# kernel transformed at each call the 512-channel layers lost (28.5 against 23.1 ms, its input's
-# gradient 44 against 27), once beforehand they ran twice as fast (11.8 against 23.1 ms).
+# Where Winograd's algorithm runs, chosen from every backbone 3x3 convolution of the benchmark
+# sweep's networks and batches (benchmarks/bench_winograd.py; the table and how each threshold
+# was read off it: benchmarks/results/winograd/). Differentiated (the training step), it is
+# never more than 5 % slower than XLA's at 64-256 channels from 48 output blocks on; with its
+# kernels transformed once beforehand (inference), at 64-512 channels from 12 blocks on. Where
+# fewer than half of the blocks' outputs fall inside the image (a 2x6 layer computes 32 outputs
+# for 12), it loses at any count.
 MIN_FEATURES = 64
 MAX_FEATURES = 256
-# Output blocks (4x4 each) over the batch below which the transforms' fixed cost wins: a
-# 128-channel layer of 64 blocks (the shipped width-16 network's layer 4, 64x192, batch 32) ran
-# 3.0 against 1.1 ms; 64 channels at 384 blocks came out even.
-MIN_BLOCKS = 192
-# With the kernels transformed once at load (conv3x3_prepared, models.prepare_for_inference),
-# what is left per call is the activations' transforms, and the 512-channel layers pay too, down
-# to 48 blocks (ResNet-34's layer 4 at 128x384, batch 16).
+MIN_BLOCKS = 48
 PREPARED_FEATURES = (64, 512)
-MIN_PREPARED_BLOCKS = 48
+MIN_PREPARED_BLOCKS = 12
+MIN_TILE_FILL = 0.5
 
 # F(4x4, 3x3) in Lavin and Gray's notation: Y = A^T [(G g G^T) * (B^T d B)] A, each 4x4 block
 # of outputs from a 6x6 tile of inputs.
@@ -229,19 +226,26 @@ def output_blocks(shape) -> int:
     return shape[0] * tiles_h * tiles_w
 
 
-def applies(
-    in_features: int, out_features: int, dtype, blocks: int, prepared: bool = False
-) -> bool:
-    """Whether a 3x3 stride-1 convolution of these features, compute dtype and output blocks
-    (:func:`output_blocks`) goes through :func:`conv3x3`: float32 on the CPU backend, both
-    feature counts in the measured range, at least :data:`MIN_BLOCKS` blocks. With its kernel
+def tile_fill(shape) -> float:
+    """The fraction of the output blocks' values that lie inside the image of an NHWC
+    ``shape`` (partial blocks at a ragged edge compute values that are cut away)."""
+    tiles_h, tiles_w = _tile_grid(*shape[1:3])
+    return shape[1] * shape[2] / (tiles_h * tiles_w * BLOCK * BLOCK)
+
+
+def applies(in_features: int, out_features: int, dtype, shape, prepared: bool = False) -> bool:
+    """Whether a 3x3 stride-1 convolution of these features and compute dtype, of an input of
+    NHWC ``shape``, goes through :func:`conv3x3`: float32 on the CPU backend, both feature
+    counts in the range, at least :data:`MIN_BLOCKS` output blocks (:func:`output_blocks`) and
+    :data:`MIN_TILE_FILL` of them inside the image (:func:`tile_fill`). With its kernel
     transformed beforehand (``prepared``), the range and the block limit are
     :data:`PREPARED_FEATURES` and :data:`MIN_PREPARED_BLOCKS`."""
     return (
         jax.default_backend() == "cpu"
         and jnp.dtype(dtype) == jnp.float32
         and features_in_range(in_features, out_features, prepared)
-        and blocks >= (MIN_PREPARED_BLOCKS if prepared else MIN_BLOCKS)
+        and output_blocks(shape) >= (MIN_PREPARED_BLOCKS if prepared else MIN_BLOCKS)
+        and tile_fill(shape) >= MIN_TILE_FILL
     )
 
 

@@ -70,18 +70,30 @@ def test_a_differentiated_convolution_has_the_direct_gradients(shape):
     np.testing.assert_array_equal(np.asarray(ours[1]), np.asarray(xla))
 
 
+def _shape_of(blocks: int, channels: int) -> tuple[int, int, int, int]:
+    """An NHWC shape of ``blocks`` whole output blocks, one row of them."""
+    return (1, winograd.BLOCK, winograd.BLOCK * blocks, channels)
+
+
 def test_applies_to_float32_convolutions_of_64_to_256_channels_on_large_images():
-    many = winograd.MIN_BLOCKS
+    many = _shape_of(winograd.MIN_BLOCKS, 64)
     assert winograd.applies(64, 256, jnp.float32, many)
     assert winograd.applies(256, 130, jnp.float32, many)
     assert not winograd.applies(32, 64, jnp.float32, many)
     assert not winograd.applies(256, 512, jnp.float32, many)
     assert winograd.applies(256, 512, jnp.float32, many, prepared=True)
     assert not winograd.applies(128, 128, jnp.bfloat16, many)
-    assert not winograd.applies(128, 128, jnp.float32, many - 1)
-    # 4x4 blocks, a partial block at a ragged edge counting whole.
+    assert not winograd.applies(128, 128, jnp.float32, _shape_of(winograd.MIN_BLOCKS - 1, 64))
+    few = _shape_of(winograd.MIN_PREPARED_BLOCKS, 64)
+    assert winograd.applies(512, 512, jnp.float32, few, prepared=True)
+    assert not winograd.applies(512, 512, jnp.float32, few[:2] + (few[2] - 4, 64), prepared=True)
+    # 4x4 blocks, a partial block at a ragged edge counting whole; a 2x6 image fills 12 of 32.
     assert winograd.BLOCK == 4
     assert winograd.output_blocks((2, 5, 8, 3)) == 2 * 2 * 2
+    assert winograd.tile_fill((1, 2, 6, 3)) == 12 / 32 and winograd.tile_fill(many) == 1.0
+    ragged = (64, 2, 6, 128)  # 128 blocks, but most of their outputs cut away
+    assert winograd.output_blocks(ragged) >= winograd.MIN_BLOCKS
+    assert not winograd.applies(128, 128, jnp.float32, ragged, prepared=True)
 
 
 def _convolutions_in(fun, *args) -> int:
@@ -89,7 +101,7 @@ def _convolutions_in(fun, *args) -> int:
 
 
 def test_the_model_s_convolutions_take_it_where_it_applies():
-    x = jax.random.normal(jax.random.key(0), (1, 64, 48, 128))  # 16 x 12 = 192 output blocks
+    x = jax.random.normal(jax.random.key(0), (1, 16, 48, 128))  # 4 x 12 = 48 output blocks
     assert winograd.output_blocks(x.shape) == winograd.MIN_BLOCKS
 
     def conv(features, strides=1, kernel=3):
@@ -111,13 +123,14 @@ def test_the_model_s_convolutions_take_it_where_it_applies():
     assert _convolutions_in(kernel_gradient, params, x) == 1
     for other in (conv(512), conv(128, strides=2), conv(128, kernel=1)):
         assert _convolutions_in(other, x) == 1
-    assert _convolutions_in(eligible, x[:, :60]) == 1  # 180 blocks: too few
+    assert _convolutions_in(eligible, x[:, :12]) == 1  # 36 blocks: too few
 
 
 def test_the_network_predicts_the_same_through_either_convolution(monkeypatch):
     # Width 32: stages of 32, 64, 128 and 256 channels; one block each keeps the compile short.
     # At this small input its deep layers have few blocks: take Winograd's for any number.
     monkeypatch.setattr(winograd, "MIN_BLOCKS", 1)
+    monkeypatch.setattr(winograd, "MIN_TILE_FILL", 0.0)
     model = models.create_model("deepsup", width=32, stage_sizes=(1, 1, 1, 1), rngs=nnx.Rngs(0))
     images = jax.random.uniform(jax.random.key(1), (2, 32, 96, 3))
     ours = jax.jit(lambda im: model(im, train=False))(images)
@@ -152,6 +165,8 @@ def test_a_prepared_network_predicts_the_same_and_keeps_its_parameters(monkeypat
     here), the prepared network runs them through Winograd's algorithm and predicts what the
     plain one does, and its parameters are untouched."""
     monkeypatch.setattr(winograd, "MIN_PREPARED_BLOCKS", 1)  # a small input: every block counts
+    monkeypatch.setattr(winograd, "MIN_TILE_FILL", 0.0)
+    monkeypatch.setattr(winograd, "MIN_BLOCKS", 10**9)  # the plain network: XLA's throughout
     model = models.create_model("deepsup", width=64, stage_sizes=(1, 1, 1, 1), rngs=nnx.Rngs(0))
     images = jax.random.uniform(jax.random.key(1), (2, 64, 128, 3))
     before = nnx.state(model, nnx.Param)
@@ -181,8 +196,7 @@ def test_a_prepared_network_predicts_the_same_and_keeps_its_parameters(monkeypat
             atol=1e-6,
         )
     ours = jax.jit(predictor())(images)
-    # Every prepared kernel's convolution left the program; those of 128-256 channels that the
-    # plain network already ran through Winograd's algorithm (none at so few blocks) among them.
+    # Every prepared kernel's convolution left the program.
     assert _convolutions_in(predictor(), images) == plain_convolutions - len(prepared)
     for name in models.PARAMETER_NAMES:
         np.testing.assert_allclose(np.asarray(ours[name]), np.asarray(plain[name]), atol=1e-5)
