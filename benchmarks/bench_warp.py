@@ -30,7 +30,7 @@ process CPU time per image, and its fraction of memory bandwidth (the minimum tr
 needs, sources read once, maps read by the floor, output written once, at its median rate, over
 the larger of 1- and 2-thread ``np.copyto`` bandwidth). The raw record goes to
 ``benchmarks/results/warp/LABEL.json``. What was tried to speed the warp up:
-``docs/warp_levers.md``.
+docs/performance.md.
 """
 
 from __future__ import annotations

@@ -21,6 +21,8 @@ def test_the_readme_python_snippet_runs_as_written(monkeypatch):
     f = float(np.asarray(names["estimates"].f)[0])
     assert 0.3 < f < 1.5
     assert names["K_cv"].shape == (3, 3)
+    result = names["result"]
+    assert result.method == "fused" and result.hw == (375, 1242) and 0.3 < result.f < 1.5
 
 
 def test_the_readme_orbslam3_example_asks_for_the_orbslam3_format():

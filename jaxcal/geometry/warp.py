@@ -14,7 +14,7 @@ pixel computes the source point it comes from, so distortion, crop and resize ar
 The sampler reads the 2x2 neighbourhood of every point with four gathers of ``C`` contiguous
 values straight from the (possibly ``uint8``) image, at one flat index per point computed in the
 same fusion as the sampling map: no index array and no float copy of the image is materialized
-(benchmarks/bench_warp.py lists what was measured to get there).
+(docs/performance.md lists what was measured to get there).
 Everything is pure ``jnp``: ``jit``, ``vmap`` and ``grad`` (with respect to the image, the
 coordinates and the camera parameters) work; the public functions check concrete input on the
 host and raise ``ValueError`` for bad input before tracing.

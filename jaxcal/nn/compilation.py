@@ -1,30 +1,24 @@
 """XLA compiler options for jaxcal's jitted programs (training step, validation, inference).
 
 On CPU, XLA hands convolutions and reductions to YNNPACK by default. YNNPACK's reductions are
-fast, but its weight-gradient convolution (the batch as the contraction) is not: for a 3x3
-64 -> 64 convolution on a 16x32x96 batch it takes 56 ms where Eigen takes 14 ms (2 cores).
-Handing YNNPACK the reductions only (``xla_cpu_experimental_ynn_fusion_type``) sends the
-convolutions back to Eigen and keeps the fast BatchNorm statistics; turning YNNPACK off
-altogether is slower than the default, because XLA's own reduction of the batch and spatial
-axes runs 40x slower than YNNPACK's. Measured with ``benchmarks/bench_train.py`` (variants
-``jaxcal-xla-default``, ``jaxcal-ynn-off``, ``jaxcal-no-barrier``): see its docstring.
+fast, but its weight-gradient convolution (the batch as the contraction) is not (4x slower than
+Eigen's for a 3x3 64 -> 64 layer). Handing YNNPACK the reductions only
+(``xla_cpu_experimental_ynn_fusion_type``) sends the convolutions back to Eigen and keeps the
+fast BatchNorm statistics; turning YNNPACK off altogether is slower than the default, because
+XLA's own reduction of the batch and spatial axes is far slower than YNNPACK's.
 
 Other backends get no options. An XLA that does not know the option (it is experimental) gets
 none either, so that jaxcal still runs, only slower.
 
 Eigen's weight-gradient convolution wants its input channels-major, so XLA puts a transpose in
 front of each one, and fuses into it the BatchNorm and ReLU that made the input, recomputed:
-such a fused transpose runs 5x slower than a plain one (8.5 against 1.6 ms for a 16x32x96x64
-tensor). :func:`weight_gradient_input` keeps them apart on CPU by passing each convolution's
-input through a one-trip loop when (and only when) it is differentiated; the ResNet-34 train
-step ran 5 % and 16 % faster at 128x384 in two runs, 18 % at 320x960
-(``benchmarks/bench_train.py``).
+such a fused transpose runs 5x slower than a plain one. :func:`weight_gradient_input` keeps them
+apart on CPU by passing each convolution's input through a one-trip loop when (and only when) it
+is differentiated.
 
 XLA's concurrency-optimized scheduler orders the thunks so that independent ones (a weight
 gradient beside the next input gradient, the two heads) run side by side; it changes the order,
-not the arithmetic. Against the default scheduler it was ahead on inference in three runs of
-``benchmarks/bench_train.py`` at 128x384 (+11 %, +28 %, +14 %; a fourth run -10 %) and on
-the training step in three of four (+33 %, -5 %, +10 %, +8 %).
+not the arithmetic. The measurements behind each option: docs/performance.md.
 """
 
 from __future__ import annotations

@@ -11,29 +11,19 @@ XLA's CPU backend runs ``lax.conv_general_dilated`` through Eigen's spatial conv
 PyTorch's oneDNN kernels beat. Here the transforms are element-wise fusions and the products one
 batched ``dot_general``, which XLA sends to its matrix kernels. The transforms read and write
 2.25 times the activation (36 values per 16 outputs), so they pay where the channels are many
-and the image is not too small. F(2x2, 3x3), which this module ran first (16 products per 2x2
-block, 2.25 times fewer multiplications, 4 times the activation written), was slower in every
-layer measured: 14.5 against 16.1 ms for a 128-channel layer of a 128x384 batch of 16 with F(4x4)
-(XLA 21.6), 11.4 against 13.7 at 256 channels (21.0), and at 64 channels F(2x2) only tied XLA's
-convolution where F(4x4) gained 13 %. The layer ranges (:data:`MIN_FEATURES`,
-:data:`MAX_FEATURES`, :data:`MIN_BLOCKS`) are where it gained, measured layer by layer. An
+and the image is not too small: :func:`applies` says where, from the thresholds below. An
 inference network transforms its kernels once (``jaxcal.nn.models.prepare_for_inference``, which
-``jaxcal.calibration.inference.Predictor`` calls at load; :func:`conv3x3_prepared`), and then the
-512-channel layers gain as well (:data:`PREPARED_FEATURES`, :data:`MIN_PREPARED_BLOCKS`); their
-transformed kernels take 2.25 times the kernels' memory (36 / 16 more than F(2x2)'s).
+``jaxcal.calibration.inference.Predictor`` calls at load; :func:`conv3x3_prepared`), which
+widens the range to 512 channels and fewer blocks; the transformed kernels take 2.25 times the
+kernels' memory.
 
 Differentiated (:func:`conv3x3`), the forward pass and the input's gradient run Winograd's
 algorithm as well: the input's gradient of a padded 3x3 stride-1 convolution is the convolution
 of the output's cotangent with the kernel turned half a turn, its channels swapped
-(:func:`input_gradient`). The kernel's gradient stays XLA's (:func:`kernel_gradient`): written
-as F(2x2)'s 16 products over the blocks (``dU = V^T (A dY A^T)``, then ``G^T dU G``) it ran 34
-against 28 ms for a 128-channel layer of a 128x384 batch of 16 and 24 against 23 ms at 256
-channels. Against PyTorch (``benchmarks/bench_train.py``; variants ``jaxcal``,
-``jaxcal-xla-training``, which runs XLA's convolution forward and backward in the training
-step, and ``jaxcal-no-winograd``): see its docstring.
-
-Only the values change, by float32 rounding, gradients alike: about 2e-6 of the output's scale
-over 8 channels, 4e-5 over 128 (F(2x2)'s: 2e-7 over 8).
+(:func:`input_gradient`). The kernel's gradient stays XLA's (:func:`kernel_gradient`), which was
+faster than its Winograd form. Only the values change, by float32 rounding, gradients alike:
+about 2e-6 of the output's scale over 8 channels, 4e-5 over 128. What was measured to choose
+F(4x4) over F(2x2) and the kernel gradient's form: docs/performance.md.
 """
 
 from __future__ import annotations
