@@ -12,9 +12,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from jaxcal.synthesis.synth import KITTI_HW
 from jaxcal.validation import check_size as _check_hw
 
-KITTI_HW = (375, 1242)
 KITTI_F_PX = 721.5
 KITTI_C_PX = (609.6, 172.9)
 KITTI_CAMERA_HEIGHT_M = 1.65

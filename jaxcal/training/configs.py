@@ -14,12 +14,11 @@ import math
 from jaxcal.nn import models
 from jaxcal.synthesis.augment import AugmentConfig
 from jaxcal.synthesis.resolution import MAX_INPUT_BLUR_PX
-from jaxcal.synthesis.synth import CAMERA_DRAWS
+from jaxcal.synthesis.synth import CAMERA_DRAWS, KITTI_HW
 
 # The paper's synthesis ranges (DESIGN.md), in the normalized convention of the output image, as
 # hashable (name, (low, high)) pairs for the frozen config.
 PAPER_RANGES = tuple(models.PAPER_RANGES.items())
-KITTI_HW = (375, 1242)
 REAL_SOURCE_KINDS = ("panoramas", "photos")
 
 

@@ -88,7 +88,7 @@ from jaxcal.training.configs import (
     with_train_scenes,
 )
 
-PARAMETER_NAMES = ("cx", "cy", "f", "lam")
+PARAMETER_NAMES = models.PARAMETER_NAMES  # the heads' order
 DATA_AXIS = "data"
 # The held-out set's cameras come from this seed whatever the run's seed, so that runs compare.
 VALIDATION_SEED = 20190602
