@@ -133,9 +133,9 @@ def test_a_finished_run_says_so_when_run_or_resumed_again(tmp_path, capsys):
     for resume in (True, False):
         again = _run(tmp_path / "run", resume=resume)
         assert again["complete"] and again["step"] == first["step"]
-        err = capsys.readouterr().err
+        err = " ".join(capsys.readouterr().err.split())  # the log wraps long lines
         assert f"training complete at step {first['step']}" in err
-        assert "checkpoints export" in err
+        assert "jaxcal.nn.checkpoints export" in err
 
 
 def test_config_round_trips_through_json_with_its_augmentation():
@@ -300,7 +300,7 @@ TWO_DEVICES = textwrap.dedent(
     import jax, numpy as np
     sys.path.insert(0, sys.argv[1])
     from test_train import _two_steps
-    from jaxcal import train
+    from jaxcal.training import train
 
     assert jax.device_count() == 2
     model, metrics = _two_steps(train.make_mesh())

@@ -224,7 +224,15 @@ def load_model_for_inference(path) -> tuple[nnx.Module, dict]:
 
 
 def _as_float32(tree):
-    return jax.tree.map(lambda x: jnp.asarray(x, jnp.float32), tree)
+    """Every leaf as a float32 jax array. Host arrays (a model file's bf16 tensors) are cast on
+    the host: cast on the device, each distinct shape would compile a conversion of its own."""
+
+    def cast(x):
+        if isinstance(x, np.ndarray):
+            return jnp.asarray(np.asarray(x, np.float32))
+        return jnp.asarray(x, jnp.float32)
+
+    return jax.tree.map(cast, tree)
 
 
 def _flatten(tree, prefix="") -> dict[str, np.ndarray]:
