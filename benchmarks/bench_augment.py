@@ -1,6 +1,5 @@
 """Cost of the photometric augmentation (:func:`jaxcal.synthesis.augment`) per batch, against the
-synthesis
-it follows and, with ``--train-step``, the whole training step of the ``cpu`` preset.
+synthesis it follows and, with ``--train-step``, the whole training step of the ``cpu`` preset.
 
 Each transform is timed alone at probability 1 (the work a batch does when every image draws
 it; under ``vmap`` a drawn-out transform is still computed and then not selected, so the

@@ -16,11 +16,10 @@ Contenders measured side by side run in rounds whose orders follow a Williams de
    fresh empty folder each run (compiling and writing the cache).
 2. Where a warm-cache cold process spends its time: ``python -c pass`` and ``python -c "import
    jaxcal.calibration.calibrate"`` as processes, and a child process (this script with ``--child``)
-   that
-   does what the command does and times each step with ``time.perf_counter``: importing
+   that does what the command does and times each step with ``time.perf_counter``: importing
    ``jaxcal.calibration.calibrate``, enabling the cache (which imports jax), importing
-   ``jaxcal.calibration.inference``
-   (flax, the model), the first call of ``load_predictor()``, reading the photo, the first
+   ``jaxcal.calibration.inference`` (flax, the model), the first call of ``load_predictor()``,
+   reading the photo, the first
    and the second prediction (``estimate_batch``, as the command calls it), and the plumb-line
    fusion (``fuse_with_lines``). The process's wall time beyond their sum is interpreter start,
    the child's own imports and exit.

@@ -6,10 +6,9 @@ A cell is a network and input (``64x192`` at width 16, the shipped model; ``64x1
 - ``train``: one step — forward with batch statistics, the four L1 losses, backward, one Adam
   update — on ready images (the on-device synthesis is excluded from both sides). Contenders:
   ``jaxcal`` (``jaxcal.nn.models.DeepSup`` through a donated jit step with jaxcal's compiler
-  options,
-  as :mod:`jaxcal.training.train` runs it), ``pytorch-eager`` (oneDNN kernels, ``channels_last``)
-  and
-  ``pytorch-compile`` (``torch.compile`` of the same module, inductor's C++ backend).
+  options, as :mod:`jaxcal.training.train` runs it), ``pytorch-eager`` (oneDNN kernels,
+  ``channels_last``)
+  and ``pytorch-compile`` (``torch.compile`` of the same module, inductor's C++ backend).
 - ``inference``: forward with running statistics, no gradients. Contenders: ``jaxcal`` (kernels
   transformed once beforehand, as :class:`jaxcal.calibration.inference.Predictor` does at load),
   ``pytorch-eager`` (``inference_mode``), ``pytorch-frozen`` (``torch.jit.trace``, ``freeze``,

@@ -8,8 +8,8 @@ The job, per size (128x384 and 320x960) in one run:
 
 jaxcal: :class:`jaxcal.nn.models.DeepSup` through the functional jit boundary of
 :mod:`jaxcal.training.train` (state donated). PyTorch: torch's eager CPU kernels (oneDNN),
-``channels_last``
-tensors and model, the same layers — :func:`jaxcal.nn.torch_convert.torch_resnet34` plus the
+``channels_last`` tensors and model, the same layers —
+:func:`jaxcal.nn.torch_convert.torch_resnet34` plus the
 position-keeping heads written out below — ``torch.optim.Adam``. Both get every CPU thread.
 
 Variants (``--variants``): ``jaxcal`` (float32 as jaxcal trains: its compiler options,

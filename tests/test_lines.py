@@ -1,8 +1,7 @@
 """The plumb-line baseline on synthetic images with straight lines distorted by a known camera.
 
 The images are made here with numpy and ``cv2.remap``, independently of ``jaxcal.geometry.warp``:
-lines
-and rectangles drawn (antialiased) on a pinhole canvas, then pulled through the division model
+lines and rectangles drawn (antialiased) on a pinhole canvas, then pulled through the division model
 of the test camera (output pixel -> ``s_d`` -> ``s_u = s_d / (1 + lam |s_d|^2)`` -> canvas)."""
 
 import math

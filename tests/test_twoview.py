@@ -1,8 +1,8 @@
 """Two-view radial geometry: the 9-point solver, the Sampson error, RANSAC, pose, Eq. 2.
 
 Scenes are built here with their own numpy division model (independent of jaxcal.geometry.twoview)
-for a
-KITTI-like camera: 1242x375 pixels, f = 721.5 px, so 0.5 px of noise is 0.5 px of a real image.
+for a KITTI-like camera: 1242x375 pixels, f = 721.5 px, so 0.5 px of noise is 0.5 px of a real
+image.
 """
 
 import numpy as np

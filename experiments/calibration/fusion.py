@@ -13,8 +13,7 @@ network's principal point, in units of its ``f``) against the truth, as ``|log(l
   :mod:`jaxcal.calibration.fusion` interpolates it between the bins' mean ``n_curves``.
 
 Writes ``results.json`` and ``table.md`` to ``--out``; the constants of
-:mod:`jaxcal.calibration.fusion` are
-the rounded fit of the shipped model's run.
+:mod:`jaxcal.calibration.fusion` are the rounded fit of the shipped model's run.
 """
 
 from __future__ import annotations

@@ -8,8 +8,8 @@ points, has no ``f`` and no ``lam`` (``NaN``).
 
 'DeepSup + plumb lines' is DeepSup's camera fused with the view's straight lines
 (:func:`jaxcal.calibration.fusion.fuse_with_lines`, ``python -m jaxcal.calibrate --method fused``):
-``lam``
-with the plumb lines, ``f`` replaced by a trusted pair of orthogonal vanishing points' where the
+``lam`` with the plumb lines, ``f`` replaced by a trusted pair of orthogonal vanishing points'
+where the
 view has one; the principal point stays the network's.
 
 'Constant' is the floor every method must beat: the centre of each synthesis range for every

@@ -12,8 +12,7 @@ photographs as taken are pinhole images (``lam = 0``; ``f = 1.343``, a 41-degree
 Beside them, each photograph is warped by the division model to each ``lam`` of ``--lam`` at the
 widest focal length that keeps every pixel inside the photograph
 (:func:`jaxcal.synthesis.synth.min_feasible_focal`), the principal point and the size kept: real
-image
-content with a known synthetic distortion, which is how the paper made its training data from
+image content with a known synthetic distortion, which is how the paper made its training data from
 KITTI's photographs. A network trained on rendered streets meets a real indoor scene here.
 
 Writes the PNGs and ``calibration.json`` (the jaxcal JSON schema, one entry per image).

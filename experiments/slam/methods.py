@@ -171,8 +171,7 @@ def network_method(
 ) -> Method:
     """The network's per-parameter median over the first ``calib_frames`` frames; ``fuse``:
     each frame's ``lam`` fused with its plumb lines first (``jaxcal.calibration.calibrate``'s
-    default).
-    ``predicted``: :func:`network_predictions` of the same frames, reused rather than run
+    default). ``predicted``: :func:`network_predictions` of the same frames, reused rather than run
     again (its seconds count in the row's)."""
     from experiments.calibration.methods import fused_parameters
     from jaxcal.calibration.export import camera_record

@@ -6,8 +6,7 @@ A video's calibration three ways, over its first ``--frames`` frames:
   table's ``deepsup`` row);
 - ``network, lam fused per frame``: the same, with each frame's ``lam`` fused with its own plumb
   lines before the median (:func:`jaxcal.calibration.fusion.fuse_with_lines`; ``python -m
-  jaxcal.calibrate``'s
-  default method);
+  jaxcal.calibrate``'s default method);
 - ``network + lines``: the same ``f``, with the distortion and its centre (the principal point)
   from one plumb-line fit to the curves of all those frames pooled
   (:func:`jaxcal.calibration.lines.estimate_lambda_frames`; the ``deepsup_lines`` row,

@@ -17,15 +17,14 @@ frames of one camera pin both far better than the network's per-frame medians do
 rendered drives and two real cameras the distortion in image units was closer on 26 of the 28,
 the principal point on 23; experiments/slam/README.md, "Step (1) alone"). Frames with fewer
 than :data:`jaxcal.calibration.lines.MIN_POOLED_CURVES` straight curves keep the per-frame
-aggregate (the reason under
-the aggregate's ``lines_failed``). ``--sequence-lines`` asks for the fit with ``--method
+aggregate (the reason under the aggregate's ``lines_failed``). ``--sequence-lines`` asks for the
+fit with ``--method
 network`` too, and makes its failure an error; ``--no-sequence-lines`` keeps the per-frame
 aggregate.
 
 The default method, ``fused``, is the network with each image's straight lines fused in
 (:func:`jaxcal.calibration.fusion.fuse_with_lines`): ``lam`` with the image's plumb lines (a
-weighted
-geometric mean, the lines weighing more the more straight curves the view has), and ``f``
+weighted geometric mean, the lines weighing more the more straight curves the view has), and ``f``
 replaced by two orthogonal vanishing points' where the view shows a trusted pair (both points
 well off the centre and short of infinity, as a wall, board or facade seen at a slant shows them;
 a street view looking down its street shows none); about 0.1 s more an image on a CPU. The

@@ -125,8 +125,8 @@ def network_input(
 def mirror_averaged(model, x: jnp.ndarray) -> dict:
     """The network's outputs on ``x (B, h, w, 3)`` averaged with its outputs on the mirrored
     images, the mirror's ``cx`` mapped back (:func:`jaxcal.geometry.camera.mirrored_cx`; ``f``,
-    ``cy``,
-    ``lam`` are mirror-invariant): a prediction that mirroring the input mirrors exactly, and
+    ``cy``, ``lam`` are mirror-invariant): a prediction that mirroring the input mirrors exactly,
+    and
     the mean of two looks at each image."""
     n = x.shape[0]
     both = model(jnp.concatenate([x, x[:, :, ::-1]]), train=False)

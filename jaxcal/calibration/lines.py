@@ -643,8 +643,7 @@ def estimate_lambda(
       ``method``; with ``vanishing_points``, ``vanishing_pairs`` too: every orthogonal pair of
       dominant vanishing points as ``{"f", "angles_deg", "support"}`` (``f`` is the
       best-supported pair's; :func:`jaxcal.calibration.fusion.trusted_vanishing_focal` says which
-      pairs fix
-      ``f`` well).
+      pairs fix ``f`` well).
 
     Raises:
       ValueError: a malformed or tiny image, or too few curves to judge straightness.

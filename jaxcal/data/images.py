@@ -1,8 +1,7 @@
 """Image files, and the intrinsics that follow an image through crop and resize.
 
 Pixel convention (DESIGN.md, :mod:`jaxcal.geometry.camera`): pixel centres at integers, ``(0, 0)``
-the
-centre of the top-left pixel. Cropping at ``(x0, y0)`` moves the principal point by the offset;
+the centre of the top-left pixel. Cropping at ``(x0, y0)`` moves the principal point by the offset;
 resizing by ``s`` maps ``x' = (x + 0.5) s - 0.5`` (what ``cv2.resize`` does), so
 ``f' = f s`` and ``c' = (c + 0.5) s - 0.5``. ``K`` keeps ``fx`` and ``fy`` apart: a resize that
 changes the aspect by a fraction of a pixel stays exact in ``K`` (``jaxcal.geometry.camera.Camera``

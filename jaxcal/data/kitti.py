@@ -9,8 +9,7 @@ Layouts (the KITTI Raw downloads, unpacked under one root):
 - unsynced + unrectified ("extract"): ``DATE/DATE_drive_NNNN_extract/image_0X/data/*.png``.
   Images keep the lens distortion; OpenCV's ``K_0X``, ``D_0X`` (for ``S_0X``) are converted to
   the one-parameter division model by :meth:`jaxcal.geometry.camera.Camera.from_opencv`, as the
-  paper did
-  for its test sequence: elements then carry ``"lam"`` next to the pinhole ``"K"``.
+  paper did for its test sequence: elements then carry ``"lam"`` next to the pinhole ``"K"``.
 
 Camera poses (ground truth for SLAM) come from OXTS, as pykitti computes them: a Mercator
 projection with scale ``s = cos(lat0)``, ``t = (s lon pi r / 180, s r ln tan((90 + lat) pi / 360),

@@ -31,8 +31,7 @@ the smoke, cpu and paper presets share one architecture and a test at 32x96 chec
 Outputs are offsets from the training ranges' centres in units of the ranges' widths:
 ``f = centre_f + width_f * v_f``, so a freshly initialized network (``v`` near 0) predicts the
 middle of each range and the training loss (:func:`jaxcal.training.train`) measures errors as
-fractions
-of each range.
+fractions of each range.
 
 DeepSup (the paper's network): branch 1 regresses ``(cx, cy)`` from ``layer3`` (stride 16),
 branch 2 regresses ``(f, lam)`` from ``layer4`` (stride 32). The paper orders the parameters

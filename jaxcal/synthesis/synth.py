@@ -279,8 +279,7 @@ def check_camera_draw(draw: str, ranges: SynthesisRanges) -> None:
 def random_mirror(key, images, cx, p: float):
     """Mirror each image of ``images (N, h, w, C)`` left-right with probability ``p``; its label
     ``cx (N,)`` (``cx_px / w``) follows (:func:`jaxcal.geometry.camera.mirrored_cx`); ``f``, ``cy``
-    and
-    ``lam`` do not change. A mirrored street is another plausible street (traffic on the other
+    and ``lam`` do not change. A mirrored street is another plausible street (traffic on the other
     side): twice the scenes for nothing."""
     flip = jax.random.bernoulli(key, p, (images.shape[0],))
     images = jnp.where(flip[:, None, None, None], images[:, :, ::-1], images)

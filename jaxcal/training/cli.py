@@ -2,8 +2,8 @@
 
 Building the parser needs only the names of the presets and choices, kept here as plain tuples
 (``tests/test_train.py`` checks them against :mod:`jaxcal.training.configs`,
-:mod:`jaxcal.nn.models` and
-:mod:`jaxcal.synthesis.synth`), so ``--help`` and a bad argument answer before jax and flax load.
+:mod:`jaxcal.nn.models` and :mod:`jaxcal.synthesis.synth`), so ``--help`` and a bad argument answer
+before jax and flax load.
 """
 
 from __future__ import annotations

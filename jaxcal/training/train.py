@@ -45,8 +45,7 @@ sees the same images; it reports median and 90th-percentile relative errors of `
 ``cx`` and ``cy``.
 
 **The cpu preset** (jaxcal.training.configs) fits in two hours on two cores; its comment says what
-it
-reaches.
+it reaches.
 """
 
 from __future__ import annotations

@@ -4,8 +4,7 @@ and whether that lets a bundle adjustment fix the focal length and the distortio
 The paper's Sec. III: two views related by a translation along the optical axis and no rotation
 say nothing about the division model's ``lam`` (any ``lam`` is explained by a matching fake
 depth, :func:`jaxcal.geometry.twoview.forward_fake_depth`), and nothing about ``f`` either (the
-image
-flow is radial from the principal point whatever the focal length). A dash-cam driving down a
+image flow is radial from the principal point whatever the focal length). A dash-cam driving down a
 straight street is that motion; its turns are not. A window is *informative* when the camera
 turns by at least :data:`MIN_ROTATION_DEG` across it or moves at least
 :data:`MIN_OFF_AXIS_DEG` off its optical axis; a sequence lets the bundle adjustment fix ``f``
