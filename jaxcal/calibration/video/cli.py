@@ -44,7 +44,7 @@ def rich_progress(bar):
 
 def refine_aggregate(aggregate: dict, frames, records, *, progress=None) -> tuple[dict, object]:
     """``aggregate`` with the camera :func:`jaxcal.calibration.video.calibrate_video` gives the
-    ``frames`` (:class:`jaxcal.calibration.calibrate.Frame`s in order) that have a record, started
+    ``frames`` (:class:`jaxcal.calibration.pipeline.Frame`s in order) that have a record, started
     from it;
     and the
     :class:`VideoCalibration`."""
