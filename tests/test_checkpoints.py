@@ -161,7 +161,7 @@ KILL_DURING_SAVE = textwrap.dedent(
     import os, signal, sys
     import numpy as np
     from orbax.checkpoint._src.path import atomicity
-    from jaxcal import checkpoints
+    from jaxcal.nn import checkpoints
 
     def die(self, *args, **kwargs):
         # Every array is written; the commit (rename or success file) never happens.

@@ -105,7 +105,7 @@ SAVING_FOREVER = textwrap.dedent(
     """
     import sys
     import numpy as np
-    from jaxcal import checkpoints
+    from jaxcal.nn import checkpoints
 
     manager = checkpoints.open_manager(sys.argv[1], max_to_keep=2)
     step = 0
