@@ -1,10 +1,11 @@
 """The network's distortion and one view's plumb lines, fused per image.
 
 The network reads ``lam`` from the whole picture; the plumb lines
-(:func:`jaxcal.calibration.lines.estimate_lambda`, with the network's principal point as the distortion centre and its
-``f`` as the unit) read it from the bending of the view's straight edges. Their errors differ in
-kind: the network's is about the same on every street view (its spread on the synthetic
-validation views, :data:`NETWORK_LOG_SPREAD`, is a fifth of ``lam`` either way) and larger on
+(:func:`jaxcal.calibration.lines.estimate_lambda`, with the network's principal point as the
+distortion centre and its ``f`` as the unit) read it from the bending of the view's straight
+edges. Their errors differ in kind: the network's is about the same on every street view (its
+spread on the synthetic validation views, :data:`NETWORK_LOG_SPREAD`, is a fifth of ``lam``
+either way) and larger on
 scenes it has not learnt; the lines' falls with the number of curves that stayed straight under
 the fit (``n_curves``): on the validation views it is ten times the network's below a dozen
 curves, then falls to about the network's from twenty on. So the two are weighted by their
