@@ -1,0 +1,1 @@
+"""From frames to calibrations: predictor, plumb lines, fusion, result type, exports, video."""

@@ -1,0 +1,1 @@
+"""The camera model: the division model on points, warps, two-view geometry."""

@@ -1,0 +1,1 @@
+"""Training images: calibrated sources warped to random cameras, augmented, blurred alike."""
