@@ -72,6 +72,11 @@ def as_rgb_batch(images, name: str = "images"):
     return images
 
 
+def unit_to_uint8(images) -> np.ndarray:
+    """Float pixels in ``[0, 1]`` as ``uint8`` (rounded to nearest, clipped to 0-255)."""
+    return np.clip(np.rint(np.asarray(images) * 255.0), 0, 255).astype(np.uint8)
+
+
 def check_unit_range(images, name: str = "images") -> None:
     """``ValueError`` unless the concrete float ``images`` are finite and in ``[0, 1]``."""
     import jax

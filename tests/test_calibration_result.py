@@ -6,23 +6,14 @@ import json
 import cv2
 import numpy as np
 import pytest
-from test_inference import write_tiny_checkpoint
+
+# The command line's fixtures, shared: tests taking ``checkpoint`` shadow the imported name.
+# ruff: noqa: F811
+from test_calibrate import checkpoint, no_compilation_cache  # noqa: F401
 from test_lines import manhattan_image
 
 import jaxcal
 from jaxcal.calibration import calibrate
-
-HW = (120, 360)
-
-
-@pytest.fixture(autouse=True)
-def no_compilation_cache(monkeypatch):
-    monkeypatch.setenv("JAXCAL_COMPILATION_CACHE", "")
-
-
-@pytest.fixture(scope="module")
-def checkpoint(tmp_path_factory):
-    return str(write_tiny_checkpoint(tmp_path_factory.mktemp("model") / "tiny.safetensors"))
 
 
 @pytest.fixture(scope="module")

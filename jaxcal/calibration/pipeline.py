@@ -176,7 +176,7 @@ def _as_frames(images, names) -> list[Frame]:
     from pathlib import Path
 
     from jaxcal.data.images import read_image
-    from jaxcal.validation import as_rgb_batch
+    from jaxcal.validation import as_rgb_batch, unit_to_uint8
 
     if isinstance(images, (str, Path, np.ndarray)):
         images = [images] if not isinstance(images, np.ndarray) or images.ndim == 3 else images
@@ -189,7 +189,7 @@ def _as_frames(images, names) -> list[Frame]:
             pixels = np.asarray(image)
         batch = as_rgb_batch(pixels, name)
         if batch.dtype != np.uint8:  # the records' pipeline reads 8-bit frames, as from files
-            batch = np.round(np.clip(batch, 0.0, 1.0) * 255.0).astype(np.uint8)
+            batch = unit_to_uint8(batch)
         frames.append(Frame(name, np.ascontiguousarray(batch[0])))
     return frames
 

@@ -33,6 +33,8 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxcal.validation import unit_to_uint8
+
 PANORAMA_SUFFIXES = (".png", ".jpg", ".jpeg")
 # Every panorama is resampled once to this size before views are cut from it: one compiled warp
 # for all, and about 1.5 panorama pixels per view pixel at the sources' 110-degree views.
@@ -270,7 +272,7 @@ class PanoramaSource:
         camera = Camera(float(self.K[0, 0] / width), 0.5 - 0.5 / width, 0.5 - 0.5 / height, 0.0)
         rotation = rotation_matrix(*self.orientation(key))
         view = _jitted_view(self.size, self.supersample)(self._panorama(index), rotation, camera)
-        image = np.clip(np.rint(np.asarray(view) * 255.0), 0, 255).astype(np.uint8)
+        image = unit_to_uint8(view)
         return {"image": image, "K": self.K.copy(), "panorama": np.int32(index)}
 
     def __repr__(self) -> str:

@@ -18,7 +18,7 @@ import numpy as np
 
 from jaxcal.scenes import appearance, layout, raycast, rigs, rooms, shading
 from jaxcal.scenes.appearance import Look, Sensor
-from jaxcal.validation import check_size
+from jaxcal.validation import check_size, unit_to_uint8
 
 MOTIONS = ("drive", "forward", "lateral", "rotate")
 # Where render_views puts its cameras: "drive" looks along the street from the travel lanes, as a
@@ -85,10 +85,6 @@ def render_cameras(
 
 def _take(index, tree):
     return jax.tree_util.tree_map(lambda a: jnp.asarray(np.asarray(a)[index]), tree)
-
-
-def _to_uint8(images: np.ndarray) -> np.ndarray:
-    return np.clip(np.rint(images * 255.0), 0, 255).astype(np.uint8)
 
 
 def _jpeg(image: np.ndarray, quality: int) -> np.ndarray:
@@ -640,7 +636,7 @@ def render_sequence(
         cfg=options.trace_config(),
         batch=options.batch,
     )
-    return _result(_to_uint8(images), depth, K, poses, times)
+    return _result(unit_to_uint8(images), depth, K, poses, times)
 
 
 def render_views(
@@ -687,7 +683,7 @@ def render_views(
         cfg=options.trace_config(),
         batch=options.batch,
     )
-    images = _to_uint8(images)
+    images = unit_to_uint8(images)
     if options.jpeg is not None:
         lo, hi = options.jpeg
         for v in range(n_views):
