@@ -223,7 +223,7 @@ def summary_rows(label):
             reason = record.get("failed") or record.get("contenders", {}).get("jaxcal", {})
             rows.append((network, batch, job, f"failed: {reason}", "", "", ""))
             continue
-        ratio = measure.Ratio(**{k: v for k, v in record["ratios"][0].items() if k != "conclusive"})
+        ratio = measure.Ratio.from_record(record["ratios"][0])
         medians = record["median_images_per_second"]
         failed = [n for n, b in record["contenders"].items() if "failed" in b]
         load = record["load_average_1min"]

@@ -434,10 +434,6 @@ def bench_size(hw, batch, args, torch):
     return result
 
 
-def _fields(ratio: dict) -> dict:
-    return {k: v for k, v in ratio.items() if k != "conclusive"}
-
-
 def main():
     from jaxcal import allocator
 
@@ -458,7 +454,7 @@ def main():
             ratios = {r["numerator"]: r for r in result[job]["ratios"]}
             for name, median in result[job]["median_images_per_second"].items():
                 ratio = ratios.get(name)
-                text = measure.Ratio(**_fields(ratio)).text() if ratio else ""
+                text = measure.Ratio.from_record(ratio).text() if ratio else ""
                 print(f"{label:8} {job:10} {name:18} {median:8.2f}  {text}")
     figures = {
         "environment": measure.environment(),

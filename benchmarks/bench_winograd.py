@@ -140,7 +140,7 @@ def write_summary(label, rows) -> Path:
 def table(rows) -> str:
     lines = ["| job | batch x H x W x C | blocks | Winograd / XLA (90 %) |", "|---|---|---|---|"]
     for r in rows:
-        ratio = measure.Ratio(**{k: v for k, v in r["ratios"][0].items() if k != "conclusive"})
+        ratio = measure.Ratio.from_record(r["ratios"][0])
         shape = " x ".join(str(v) for v in r["shape"])
         lines.append(f"| {r['job']} | {shape} | {r['blocks']} | {ratio.text()} |")
     return "\n".join(lines)

@@ -86,6 +86,14 @@ class Ratio:
     def conclusive(self) -> bool:
         return self.half_width <= MAX_HALF_WIDTH
 
+    def to_record(self) -> dict:
+        """The ratio as a record writes it: its fields and whether it is conclusive."""
+        return dataclasses.asdict(self) | {"conclusive": self.conclusive}
+
+    @classmethod
+    def from_record(cls, record: dict) -> Ratio:
+        return cls(**{k: v for k, v in record.items() if k != "conclusive"})
+
     def text(self) -> str:
         if not self.conclusive:
             return f"inconclusive (+-{100 * self.half_width:.0f} %)"
@@ -174,7 +182,7 @@ def measure(
         "orders": orders,
         "load_average_1min": load,
         "seconds": time.perf_counter() - started,
-        "ratios": [dataclasses.asdict(r) | {"conclusive": r.conclusive} for r in found],
+        "ratios": [r.to_record() for r in found],
     }
 
 
