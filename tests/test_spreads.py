@@ -1,7 +1,5 @@
-"""Spreads: the network's Laplace scales through the predictor, their temperature in the model
-file, and the coverage arithmetic of experiments.calibration.spreads."""
-
-import math
+"""Spreads: the network's scales through the predictor, their temperature and shape in the
+model file, and the coverage arithmetic of experiments.calibration.spreads."""
 
 import numpy as np
 import pytest
@@ -76,6 +74,13 @@ def test_temperature_travels_in_the_model_file(model_file, tmp_path):
     np.testing.assert_allclose(np.asarray(scaled.cy), 0.5 * np.asarray(raw.cy), rtol=1e-6)
     assert checkpoints.read_measurements(calibrated_file)["spread_temperature"]["lam"] == 3.0
     assert checkpoints.read_measurements(model_file) == {}
+    assert plain.spread_shape == dict.fromkeys(("f", "cx", "cy", "lam"), 1.0)
+    shaped = checkpoints.with_measurements(
+        model_file, tmp_path / "shaped.safetensors", {"spread_shape": {"f": 2.0}}
+    )
+    assert load_predictor(shaped, mirror=False).spread_shape == {
+        "f": 2.0, "cx": 1.0, "cy": 1.0, "lam": 1.0
+    }  # fmt: skip
 
 
 def test_a_network_without_spread_heads_gives_none():
@@ -90,14 +95,33 @@ def test_laplace_errors_cover_their_nominal_levels():
     rng = np.random.default_rng(0)
     scale = rng.uniform(0.01, 0.2, size=(20000, 4))
     errors = rng.laplace(0.0, scale)
-    covered = spreads.coverage(errors, scale)
+    laplace = dict.fromkeys(("f", "cx", "cy", "lam"), 1.0)
+    covered = spreads.coverage(errors, scale, laplace)
     for name in ("f", "cx", "cy", "lam"):
         for p in spreads.LEVELS:
             assert covered[name][f"{p:.1f}"] == pytest.approx(p, abs=0.015)
-    # Spreads that are too small by 2 get a temperature of 2.
+    # Spreads that are too small by 2 get a temperature of 2, and the Laplace law's shape.
     found = spreads.temperatures(errors, scale / 2)
     assert all(t == pytest.approx(2.0, rel=0.03) for t in found.values())
-    assert spreads.interval_half_width(np.array([1.0]), 0.9)[0] == pytest.approx(math.log(10))
+    assert all(k == pytest.approx(1.0, rel=0.05) for k in spreads.shapes(errors, scale).values())
+
+
+def test_gaussian_errors_get_a_lighter_tail_that_covers_both_levels():
+    # Errors lighter-tailed than Laplace: with the temperature alone the 90 % interval would
+    # cover about 97 %; the fitted shape brings both levels back.
+    rng = np.random.default_rng(1)
+    scale = rng.uniform(0.01, 0.2, size=(20000, 4))
+    errors = rng.normal(0.0, scale)
+    t = spreads.temperatures(errors, scale)
+    calibrated = scale * np.asarray([t[n] for n in ("f", "cx", "cy", "lam")])
+    laplace = spreads.coverage(errors, calibrated, dict.fromkeys(("f", "cx", "cy", "lam"), 1.0))
+    assert all(c["0.9"] > 0.95 for c in laplace.values())
+    shape = spreads.shapes(errors, calibrated)
+    covered = spreads.coverage(errors, calibrated, shape)
+    for name in ("f", "cx", "cy", "lam"):
+        assert shape[name] == pytest.approx(1.34, abs=0.05)  # a half-normal |e|: ratio 2.44
+        assert covered[name]["0.5"] == pytest.approx(0.5, abs=0.015)
+        assert covered[name]["0.9"] == pytest.approx(0.9, abs=0.015)
 
 
 def test_reliable_images_are_those_with_a_narrow_f_interval():
@@ -133,8 +157,11 @@ def test_calibrate_shows_and_writes_the_spreads_and_flags_a_wide_one(model_file,
         out, err = capsys.readouterr()
         assert code == 0, err
         record = export.read_json(out_json)["images"][0]  # validates against the schema
-        assert set(record["std"]) == {"f", "cx", "cy", "lam"}
+        assert set(record["std"]) == set(record["interval90"]) == {"f", "cx", "cy", "lam"}
         assert all(v > 0 for v in record["std"].values())
+        # The Laplace law (no shape stored): std sqrt(2) s, the 90 % half-width s ln 10.
+        for name, std in record["std"].items():
+            assert record["interval90"][name] == pytest.approx(std / 2**0.5 * np.log(10))
         assert f"f={record['f']:.4f}+-{record['std']['f']:.3f}" in out
         assert ("is uncertain" in err) == wide
         assert ("warnings" in record) == wide

@@ -1,12 +1,12 @@
 """How far to trust each estimate: the spread heads' calibration, coverage and use.
 
-A network trained with spread heads (``TrainConfig.spread``) gives each parameter a Laplace
-scale ``b``; the central ``p`` interval is ``value +- t b ln(1 / (1 - p))`` with a temperature
-``t`` per parameter. ``calibrate`` sets ``t`` on validation sets alone, so that the median of
-``|error| / (t b)`` over them is ``ln 2`` (the 50 % interval covers half of them), and writes a
-copy of the model file with ``t`` in its metadata (:func:`jaxcal.nn.checkpoints.with_measurements`),
-where :meth:`jaxcal.calibration.inference.Predictor.estimate` reads it. ``report`` measures, on any
-sets:
+A network trained with spread heads (``TrainConfig.spread``) gives each parameter a scale
+``b``; the error law of :mod:`jaxcal.calibration.uncertainty` turns a scale into intervals with a
+temperature ``t`` and a shape ``k`` per parameter. ``calibrate`` sets both on validation sets
+alone: ``t`` so that the median of ``|error| / (t b)`` over them is ``ln 2`` (the 50 % interval
+covers half of them), ``k`` so that the 90 % interval covers 90 %; it writes a copy of the model
+file with them in its metadata (:func:`jaxcal.nn.checkpoints.with_measurements`), where
+:class:`jaxcal.calibration.inference.Predictor` reads them. ``report`` measures, on any sets:
 the coverage of the 50 % and 90 % intervals per parameter, a reliability plot (nominal against
 observed coverage), and the median ``f`` error of the images whose ``f`` spread is under
 :data:`RELIABLE_F_SPREAD` against the rest.
@@ -28,12 +28,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import sys
 from pathlib import Path
 
 import numpy as np
 
+from jaxcal.calibration import uncertainty
 from jaxcal.calibration.fusion import RELIABLE_F_INTERVAL as RELIABLE_F_SPREAD
 from jaxcal.geometry.camera import PARAMETER_NAMES
 
@@ -55,36 +55,46 @@ def estimates(predictor, images, *, batch: int = 8) -> tuple[np.ndarray, np.ndar
     return np.concatenate(values), np.concatenate(spreads)
 
 
-def interval_half_width(spreads: np.ndarray, p: float) -> np.ndarray:
-    """Half-width of the central ``p`` interval of a Laplace distribution of scale ``spreads``."""
-    return spreads * math.log(1.0 / (1.0 - p))
-
-
 def temperatures(errors: np.ndarray, spreads: np.ndarray) -> dict[str, float]:
     """Per parameter, the factor on the spreads that makes the 50 % interval cover half."""
-    ratio = np.abs(errors) / spreads
-    return {n: float(np.median(ratio[:, i]) / math.log(2.0)) for i, n in enumerate(PARAMETER_NAMES)}
+    return {
+        n: uncertainty.fit_temperature(errors[:, i], spreads[:, i])
+        for i, n in enumerate(PARAMETER_NAMES)
+    }
 
 
-def coverage(errors: np.ndarray, spreads: np.ndarray, levels=LEVELS) -> dict:
+def shapes(errors: np.ndarray, spreads: np.ndarray) -> dict[str, float]:
+    """Per parameter, the error law's shape that makes the 90 % interval cover 90 % (spreads
+    already multiplied by their :func:`temperatures`)."""
+    return {
+        n: uncertainty.fit_shape(errors[:, i], spreads[:, i]) for i, n in enumerate(PARAMETER_NAMES)
+    }
+
+
+def coverage(errors: np.ndarray, spreads: np.ndarray, shape: dict, levels=LEVELS) -> dict:
     """``{name: {p: fraction of |error| <= half-width(p)}}``."""
     inside = {}
     for i, name in enumerate(PARAMETER_NAMES):
         inside[name] = {
             f"{p:.1f}": float(
-                np.mean(np.abs(errors[:, i]) <= interval_half_width(spreads[:, i], p))
+                np.mean(
+                    np.abs(errors[:, i])
+                    <= uncertainty.half_width(spreads[:, i], p, shape.get(name, 1.0))
+                )
             )
             for p in levels
         }
     return inside
 
 
-def reliability_split(values, spreads, labels, limit: float = RELIABLE_F_SPREAD) -> dict:
+def reliability_split(
+    values, spreads, labels, f_shape: float = 1.0, limit: float = RELIABLE_F_SPREAD
+) -> dict:
     """Median relative ``f`` error of the images whose 90 % ``f`` interval is within ``limit``
     (relative) and of the rest, and how many of each."""
     f, f_true = values[:, 0], labels[:, 0]
     error = np.abs(f - f_true) / f_true
-    reliable = interval_half_width(spreads[:, 0], 0.9) / f <= limit
+    reliable = uncertainty.half_width(spreads[:, 0], 0.9, f_shape) / f <= limit
     summary = {"limit": limit, "reliable": int(reliable.sum()), "rest": int((~reliable).sum())}
     for key, mask in (("reliable_f", reliable), ("rest_f", ~reliable)):
         summary[key] = float(np.median(error[mask])) if mask.any() else None
@@ -175,16 +185,17 @@ def fusion_comparison(images, values, spreads, labels) -> dict:
     return summary
 
 
-def report_sets(measured: dict, sets: dict | None = None) -> dict:
+def report_sets(measured: dict, shape: dict, sets: dict | None = None) -> dict:
     """Per set: coverage, the reliable/rest split and, with ``sets`` (their images), the
     fusion with constant against learnt network spreads."""
     report = {}
     for name, m in measured.items():
         errors = m["values"] - m["labels"]
+        split = reliability_split(m["values"], m["spreads"], m["labels"], shape["f"])
         report[name] = {
             "images": len(errors),
-            "coverage": coverage(errors, m["spreads"]),
-            "reliability_split": reliability_split(m["values"], m["spreads"], m["labels"]),
+            "coverage": coverage(errors, m["spreads"], shape),
+            "reliability_split": split,
             "median_relative_spread_f": float(np.median(m["spreads"][:, 0] / m["values"][:, 0])),
         }
         if sets is not None:
@@ -258,18 +269,23 @@ def main(argv=None) -> int:
         spreads = np.concatenate([m["spreads"] for m in measured.values()])
         found = temperatures(errors, spreads)
         stored = {n: found[n] * predictor.spread_temperature[n] for n in PARAMETER_NAMES}
-        checkpoints.with_measurements(
-            source, out, {"spread_temperature": stored, "spread_calibrated_on": sorted(sets)}
-        )
-        print(json.dumps({"spread_temperature": stored, "sets": sorted(sets)}))
+        found_shape = shapes(errors, spreads * np.asarray([found[n] for n in PARAMETER_NAMES]))
+        fitted = {
+            "spread_temperature": stored,
+            "spread_shape": found_shape,
+            "spread_calibrated_on": sorted(sets),
+        }
+        checkpoints.with_measurements(source, out, fitted)
+        print(json.dumps(fitted))
         return 0
     out.mkdir(parents=True, exist_ok=True)
     report = {
         "checkpoint": str(args.checkpoint),
         "mirror": not args.no_mirror,
         "spread_temperature": predictor.spread_temperature,
+        "spread_shape": predictor.spread_shape,
         "reliable_f_spread": RELIABLE_F_SPREAD,
-        "sets": report_sets(measured, sets if args.fusion else None),
+        "sets": report_sets(measured, predictor.spread_shape, sets if args.fusion else None),
     }
     (out / "spreads.json").write_text(json.dumps(report, indent=1) + "\n")
     (out / "spreads.md").write_text(markdown(report))

@@ -97,6 +97,8 @@ _IMAGE = {
             },
         },
         "std": _STD,
+        # Half-widths of the central 90 % intervals (a network with spread heads).
+        "interval90": _STD,
         # Where the evidence disagrees or is thin (jaxcal.calibration.fusion.evidence_warnings).
         "warnings": {"type": "array", "items": {"type": "string"}},
     },
@@ -117,6 +119,8 @@ _AGGREGATE = {
         **_INTRINSICS,
         "spread": {"type": "object"},
         "std": _STD,
+        # Half-widths of the central 90 % intervals (a network with spread heads).
+        "interval90": _STD,
         # The per-frame median weighs frames by their own spreads (a network with spread heads).
         "weighted_by": {"type": "string"},
         "alternative": _ESTIMATE,

@@ -65,14 +65,14 @@ RELIABLE_F_INTERVAL = 0.25
 VANISHING_MIN_SUPPORT = 2.0
 
 
-def network_log_spread(lam: float, lam_spread: float | None) -> float:
-    """The network's expected ``|log(lam / lam_true)|`` for one image: from its own Laplace
+def network_log_spread(lam: float, lam_scale: float | None) -> float:
+    """The network's expected ``|log(lam / lam_true)|`` for one image: from its own calibrated
     scale of ``lam`` (a network with spread heads, ``Predictor.estimate``; the median absolute
-    error is ``lam_spread ln 2``, relative to ``|lam|`` to first order), held within
-    ``[0.02, 3]``; :data:`NETWORK_LOG_SPREAD` without one."""
-    if lam_spread is None or not (math.isfinite(lam_spread) and lam_spread > 0) or lam == 0:
+    error is ``lam_scale ln 2``, :mod:`jaxcal.calibration.uncertainty`, relative to ``|lam|`` to
+    first order), held within ``[0.02, 3]``; :data:`NETWORK_LOG_SPREAD` without one."""
+    if lam_scale is None or not (math.isfinite(lam_scale) and lam_scale > 0) or lam == 0:
         return NETWORK_LOG_SPREAD
-    return float(min(3.0, max(0.02, lam_spread * math.log(2.0) / abs(lam))))
+    return float(min(3.0, max(0.02, lam_scale * math.log(2.0) / abs(lam))))
 
 
 def trusted_vanishing_focal(
@@ -188,44 +188,45 @@ CHECKING_CURVES = 12
 STRONG_LAM = 0.5
 
 
-def ninety_percent_half_width(std: float) -> float:
-    """Half-width of the central 90 % interval of a Laplace error of standard deviation
-    ``std`` (scale ``std / sqrt 2``)."""
-    return std / math.sqrt(2.0) * math.log(10.0)
-
-
 def spread_warnings(record: dict, limit: float = RELIABLE_F_INTERVAL) -> list[str]:
-    """One-line warnings where a record's own standard deviations (``std``, a network with
-    spread heads) say its ``f`` is unreliable: a 90 % interval wider than ``limit`` of ``f``."""
-    std, f = record.get("std") or {}, record.get("f")
-    if std.get("f") is None or f is None:
+    """One-line warnings where a record's own uncertainty (``interval90``, a network with spread
+    heads) says its ``f`` is unreliable: a 90 % interval wider than ``limit`` of ``f``."""
+    half, f = (record.get("interval90") or {}).get("f"), record.get("f")
+    if half is None or f is None:
         return []
-    half = ninety_percent_half_width(std["f"]) / f
-    if half <= limit:
+    relative = half / f
+    if relative <= limit:
         return []
     return [
-        f"f {f:.3f} is uncertain: its 90 % interval is +-{100 * half:.0f} % (the network's own "
-        "spread); a view with straight lines at a slant, a video (--sequence) or a known focal "
-        "length will fix it better"
+        f"f {f:.3f} is uncertain: its 90 % interval is +-{100 * relative:.0f} % (the network's "
+        "own spread); a view with straight lines at a slant, a video (--sequence) or a known "
+        "focal length will fix it better"
     ]
 
 
-def fused_std(record: dict, fusion: dict, network_spread: float) -> dict | None:
-    """The fused record's standard deviations from the network's (``record["std"]``): ``f``
-    unknown where vanishing points replaced it; ``lam`` from the inverse-variance mix of the
-    network's and the lines' log spreads, back in ``lam``'s units."""
-    std = record.get("std")
-    if std is None:
+def fused_std(
+    record: dict, fusion: dict, network_spread: float, lam_shape: float = 1.0
+) -> tuple[dict, dict] | None:
+    """The fused record's ``(std, interval90)`` from the network's (``record``): ``f`` unknown
+    where vanishing points replaced it; ``lam`` from the inverse-variance mix of the network's
+    and the lines' log spreads, back in ``lam``'s units with the network's shape of ``lam``
+    (:mod:`jaxcal.calibration.uncertainty`)."""
+    from jaxcal.calibration.uncertainty import LN2, half_width, standard_deviation
+
+    std, interval = record.get("std"), record.get("interval90")
+    if std is None or interval is None:
         return None
-    fused = dict(std)
+    std, interval = dict(std), dict(interval)
     if fusion["vanishing_f"] is not None:
-        fused["f"] = None
+        std["f"] = interval["f"] = None
     lam = fusion["lam"]
     if fusion["weight"] > 0 and lam:
         lines = lines_log_spread(fusion["n_curves"])
         log_spread = network_spread * lines / math.hypot(network_spread, lines)
-        fused["lam"] = math.sqrt(2.0) * log_spread * abs(lam) / math.log(2.0)
-    return fused
+        scale = log_spread * abs(lam) / LN2
+        std["lam"] = float(standard_deviation(scale, lam_shape))
+        interval["lam"] = float(half_width(scale, 0.9, lam_shape))
+    return std, interval
 
 
 def evidence_warnings(record: dict, lam_range: tuple[float, float] = (-1.0, 0.0)) -> list[str]:

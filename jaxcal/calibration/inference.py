@@ -179,6 +179,9 @@ class Predictor:
       spread_temperature: ``{name: t}`` the raw spreads are multiplied by (measured on
         validation sets and stored in the model file, ``measurements["spread_temperature"]``;
         1 where none was stored).
+      spread_shape: ``{name: k}``, the shape of each parameter's error law
+        (:mod:`jaxcal.calibration.uncertainty`; ``measurements["spread_shape"]``, 1 where none
+        was stored: the Laplace law).
       traces: how many times the prediction has been traced (one per new input shape).
     """
 
@@ -196,6 +199,8 @@ class Predictor:
         self.has_spread = bool(config.get("spread", False))
         stored = self.measurements.get("spread_temperature", {})
         self.spread_temperature = {n: float(stored.get(n, 1.0)) for n in PARAMETER_NAMES}
+        shapes = self.measurements.get("spread_shape", {})
+        self.spread_shape = {n: float(shapes.get(n, 1.0)) for n in PARAMETER_NAMES}
         self._mirror = bool(mirror)
         self.checkpoint = checkpoint
         self.net_hw = tuple(int(v) for v in config["image_hw"])
@@ -244,9 +249,10 @@ class Predictor:
 
     def estimate(self, images) -> tuple[Camera, Camera | None]:
         """``(camera, spreads)``: :meth:`__call__`'s camera and, for a network with spread
-        heads, each parameter's calibrated Laplace scale ``b`` (the error's median is ``b ln 2``;
-        the central ``p`` interval is ``value +- b ln(1 / (1 - p))``) as a :class:`Camera` of
-        ``(B,)`` fields; ``None`` without spread heads."""
+        heads, each parameter's calibrated scale ``s`` (the error's median is ``s ln 2``; its
+        intervals and standard deviation follow with :attr:`spread_shape`,
+        :mod:`jaxcal.calibration.uncertainty`) as a :class:`Camera` of ``(B,)`` fields; ``None``
+        without spread heads."""
         camera, spreads = self._predict(self._state, self.check_images(images))
         if spreads is None:
             return camera, None
@@ -503,9 +509,11 @@ def aggregate_records(
         # The frames of one video share their camera and most of their scene, so their errors
         # do not average out: the aggregate keeps a typical frame's standard deviation.
         aggregate["weighted_by"] = "1 / std^2 of each frame (the network's own spreads)"
-        aggregate["std"] = {
-            n: float(np.median([r["std"][n] for r in used])) for n in PARAMETER_NAMES
-        }
+        for key in ("std", "interval90"):
+            if all(key in r for r in used):
+                aggregate[key] = {
+                    n: float(np.median([r[key][n] for r in used])) for n in PARAMETER_NAMES
+                }
     alternative = estimate(other)
     del alternative["width"], alternative["height"]
     aggregate["alternative"] = {"method": other, **alternative}

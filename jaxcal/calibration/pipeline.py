@@ -14,6 +14,8 @@ from collections.abc import Iterator
 
 import numpy as np
 
+from jaxcal.geometry.camera import PARAMETER_NAMES
+
 METHODS = ("network", "fused", "lines", "lines+ovp")
 NETWORK_METHODS = ("network", "fused")
 
@@ -28,16 +30,18 @@ class Frame:
     image: np.ndarray  # (H, W, 3) uint8 RGB
 
 
-def fused_record(image: np.ndarray, record: dict) -> dict:
+def fused_record(
+    image: np.ndarray, record: dict, *, lam_scale: float | None = None, lam_shape: float = 1.0
+) -> dict:
     """A network ``record`` of ``image`` with the image's straight lines fused in
     (:func:`jaxcal.calibration.fusion.fuse_with_lines`: ``lam`` always, ``f`` where the vanishing
-    points
-    are trusted; ``K`` is rebuilt from the fused camera)."""
+    points are trusted; ``K`` is rebuilt from the fused camera). ``lam_scale`` and ``lam_shape``:
+    the network's error law of ``lam`` for this image (:mod:`jaxcal.calibration.uncertainty`),
+    where it has spread heads."""
     from jaxcal.calibration.export import calibration_record
     from jaxcal.calibration.fusion import fuse_with_lines, fused_std, network_log_spread
 
-    lam_std = (record.get("std") or {}).get("lam")
-    spread = network_log_spread(record["lam"], None if lam_std is None else lam_std / SQRT2)
+    spread = network_log_spread(record["lam"], lam_scale)
     fusion = fuse_with_lines(
         image, *(record[name] for name in ("f", "cx", "cy", "lam")), network_spread=spread
     )
@@ -46,9 +50,9 @@ def fused_record(image: np.ndarray, record: dict) -> dict:
     )
     kept = ("network_f", "vanishing_f", "network_lam", "lines_lam", "n_curves", "weight")
     result = {**record, **fused, "fusion": {key: fusion[key] for key in kept}}
-    std = fused_std(record, fusion, spread)
-    if std is not None:
-        result["std"] = std
+    fused = fused_std(record, fusion, spread, lam_shape)
+    if fused is not None:
+        result["std"], result["interval90"] = fused
     return with_warnings(result)
 
 
@@ -62,12 +66,19 @@ def with_warnings(record: dict, *, fused: bool = True) -> dict:
     return {**record, "warnings": warnings} if warnings else record
 
 
-# A Laplace error of scale b has the standard deviation sqrt(2) b.
-SQRT2 = 2.0**0.5
+def uncertainty_fields(scales: dict, shapes: dict) -> dict:
+    """A record's ``std`` and ``interval90`` (half-widths of the central 90 % intervals) from
+    each parameter's calibrated scale and shape (:mod:`jaxcal.calibration.uncertainty`)."""
+    from jaxcal.calibration.uncertainty import half_width, standard_deviation
+
+    return {
+        "std": {n: float(standard_deviation(s, shapes.get(n, 1.0))) for n, s in scales.items()},
+        "interval90": {n: float(half_width(s, 0.9, shapes.get(n, 1.0))) for n, s in scales.items()},
+    }
 
 
 def estimate_batch(predictor, images: list[np.ndarray]):
-    """``(cameras, spreads)`` of a batch: the predictor's Laplace scales where it has spread
+    """``(cameras, spreads)`` of a batch: the predictor's calibrated scales where it has spread
     heads (:meth:`jaxcal.calibration.inference.Predictor.estimate`), else ``None``."""
     batch = np.stack(images)
     if getattr(predictor, "has_spread", False):
@@ -95,20 +106,22 @@ def network_records(
             group = batch[start : start + size]
             start += size
             cameras, spreads = estimate_batch(predictor, [frame.image for frame in group])
-            fields = [np.asarray(getattr(cameras, n)) for n in ("f", "cx", "cy", "lam")]
+            fields = [np.asarray(getattr(cameras, n)) for n in PARAMETER_NAMES]
+            shapes = getattr(predictor, "spread_shape", {})
             for i, frame in enumerate(group):
                 camera = type(cameras)(*(values[i] for values in fields))
                 record = {"path": frame.name, **camera_record(frame.image.shape[:2], camera)}
+                scales = None
                 if spreads is not None:
-                    record["std"] = {
-                        n: SQRT2 * float(np.asarray(getattr(spreads, n))[i])
-                        for n in ("f", "cx", "cy", "lam")
-                    }
-                yield (
-                    fused_record(frame.image, record)
-                    if fuse
-                    else with_warnings(record, fused=False)
-                )
+                    scales = {n: float(np.asarray(getattr(spreads, n))[i]) for n in PARAMETER_NAMES}
+                    record.update(uncertainty_fields(scales, shapes))
+                if fuse:
+                    lam_scale = None if scales is None else scales["lam"]
+                    yield fused_record(
+                        frame.image, record, lam_scale=lam_scale, lam_shape=shapes.get("lam", 1.0)
+                    )
+                else:
+                    yield with_warnings(record, fused=False)
 
     for frame in frames:
         try:
