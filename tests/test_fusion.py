@@ -180,6 +180,24 @@ def test_spread_experiment_end_to_end_on_line_images(tmp_path):
     assert [row["views"] for row in results["lines_law"]["bins"]] == [3, 3]
     assert "jaxcal.calibration.fusion table" in fusion_experiment.markdown(results)
 
+    # The measured spreads travel in the model file to the predictor and weigh its fusion.
+    model_file = tmp_path / "tiny.safetensors"
+    assert predictor.fusion_spreads["network"] == fusion.NETWORK_LOG_SPREAD
+    fusion_experiment.write_spreads(str(model_file), results)
+    measured = jaxcal.load_predictor(model_file)
+    assert measured.fusion_spreads["network"] == pytest.approx(results["network_spread"], abs=5e-4)
+    table = measured.fusion_spreads["lines"]
+    assert [n for n, _ in table] == pytest.approx(
+        [n for n, _ in results["lines_law"]["table"]], abs=0.05
+    )
+    from jaxcal.calibration.pipeline import fused_record
+
+    record = {"f": f, "cx": 0.5, "cy": 0.5, "lam": -0.3}
+    record = {**record, "path": "x", "width": hw[1], "height": hw[0], "K": [[1, 0, 0]] * 3}
+    own = fused_record(images[2], record, spreads={"network": 5.0, "lines": table})
+    default = fused_record(images[2], record)
+    assert own["fusion"]["weight"] > default["fusion"]["weight"]  # an unsure network: lines win
+
 
 def test_a_network_spread_weighs_the_lines_by_the_image():
     from jaxcal.calibration.fusion import NETWORK_LOG_SPREAD, lines_weight, network_log_spread

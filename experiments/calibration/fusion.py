@@ -12,8 +12,10 @@ network's principal point, in units of its ``f``) against the truth, as ``|log(l
   view counts as infinitely wrong), made non-increasing in ``n_curves`` (:func:`spread_table`);
   :mod:`jaxcal.calibration.fusion` interpolates it between the bins' mean ``n_curves``.
 
-Writes ``results.json`` and ``table.md`` to ``--out``; the constants of
-:mod:`jaxcal.calibration.fusion` are the rounded fit of the shipped model's run.
+Writes ``results.json`` and ``table.md`` to ``--out``; ``--write`` also stores both spreads in
+the model file's metadata (``network_log_spread``, ``lines_log_spread``), where
+:class:`jaxcal.calibration.inference.Predictor` reads them in place of the defaults of
+:mod:`jaxcal.calibration.fusion`.
 """
 
 from __future__ import annotations
@@ -115,6 +117,18 @@ def run(predictor, test_set, *, bins: int = 6) -> dict:
     }
 
 
+def write_spreads(model_file: str, results: dict) -> None:
+    """Store the measured spreads in ``model_file``'s metadata (the weights are unchanged)."""
+    from jaxcal.nn.checkpoints import with_measurements
+
+    measured = {
+        "network_log_spread": round(results["network_spread"], 3),
+        "lines_log_spread": [[round(n, 1), round(s, 3)] for n, s in results["lines_law"]["table"]],
+        "fusion_measured_on": results["test_set"]["name"],
+    }
+    with_measurements(model_file, model_file, measured)
+
+
 def markdown(results: dict) -> str:
     law = results["lines_law"]
     lines = [
@@ -148,7 +162,12 @@ def main(argv=None) -> int:
     parser.add_argument("--scenes", type=int, default=50, help="validation scenes (one view each)")
     parser.add_argument("--variants", type=int, default=4, help="cameras per view")
     parser.add_argument("--bins", type=int, default=6)
+    parser.add_argument(
+        "--write", action="store_true", help="store the spreads in the (.safetensors) model file"
+    )
     args = parser.parse_args(argv)
+    if args.write and not (args.checkpoint and args.checkpoint[0].endswith(".safetensors")):
+        parser.error("--write needs --checkpoint MODEL.safetensors")
     import jaxcal
     from experiments.calibration import data
     from jaxcal.training.train import streets_cache_dir
@@ -165,7 +184,10 @@ def main(argv=None) -> int:
             cache_dir=str(streets_cache_dir()),
         )
         predictor = jaxcal.load_predictor(*args.checkpoint[:1])
-        return run(predictor, test_set, bins=3 if args.quick else args.bins)
+        results = run(predictor, test_set, bins=3 if args.quick else args.bins)
+        if args.write:
+            write_spreads(args.checkpoint[0], results)
+        return results
 
     return compute_and_publish(args.out, parser.prog, argv, compute, markdown)
 

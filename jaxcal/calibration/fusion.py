@@ -37,10 +37,12 @@ import math
 
 import numpy as np
 
-# Median |log(lam / lam_true)| of the shipped network (mirror-averaged) on the validation views.
+# Defaults for a model file that carries no measurement of its own (``network_log_spread`` and
+# ``lines_log_spread`` in its metadata, written by ``python -m experiments.calibration.fusion
+# --write``): a width-16 network's median |log(lam / lam_true)| (mirror-averaged) on the
+# validation views, and the lines' on the same views as (mean n_curves of a bin, spread), made
+# non-increasing in n_curves (experiments.calibration.fusion.spread_table).
 NETWORK_LOG_SPREAD = 0.281
-# The lines' median |log(lam / lam_true)| on the same views: (mean n_curves of a bin, spread),
-# made non-increasing in n_curves (experiments.calibration.fusion.spread_table).
 LINES_LOG_SPREAD = (
     (7.6, 1.992),
     (15.5, 0.391),
@@ -65,13 +67,16 @@ RELIABLE_F_INTERVAL = 0.25
 VANISHING_MIN_SUPPORT = 2.0
 
 
-def network_log_spread(lam: float, lam_scale: float | None) -> float:
+def network_log_spread(
+    lam: float, lam_scale: float | None, default: float = NETWORK_LOG_SPREAD
+) -> float:
     """The network's expected ``|log(lam / lam_true)|`` for one image: from its own calibrated
     scale of ``lam`` (a network with spread heads, ``Predictor.estimate``; the median absolute
     error is ``lam_scale ln 2``, :mod:`jaxcal.calibration.uncertainty`, relative to ``|lam|`` to
-    first order), held within ``[0.02, 3]``; :data:`NETWORK_LOG_SPREAD` without one."""
+    first order), held within ``[0.02, 3]``; ``default`` (the model file's measured spread,
+    ``Predictor.fusion_spreads``) without one."""
     if lam_scale is None or not (math.isfinite(lam_scale) and lam_scale > 0) or lam == 0:
-        return NETWORK_LOG_SPREAD
+        return default
     return float(min(3.0, max(0.02, lam_scale * math.log(2.0) / abs(lam))))
 
 
@@ -205,7 +210,11 @@ def spread_warnings(record: dict, limit: float = RELIABLE_F_INTERVAL) -> list[st
 
 
 def fused_std(
-    record: dict, fusion: dict, network_spread: float, lam_shape: float = 1.0
+    record: dict,
+    fusion: dict,
+    network_spread: float,
+    lam_shape: float = 1.0,
+    table=LINES_LOG_SPREAD,
 ) -> tuple[dict, dict] | None:
     """The fused record's ``(std, interval90)`` from the network's (``record``): ``f`` unknown
     where vanishing points replaced it; ``lam`` from the inverse-variance mix of the network's
@@ -221,7 +230,7 @@ def fused_std(
         std["f"] = interval["f"] = None
     lam = fusion["lam"]
     if fusion["weight"] > 0 and lam:
-        lines = lines_log_spread(fusion["n_curves"])
+        lines = lines_log_spread(fusion["n_curves"], table)
         log_spread = network_spread * lines / math.hypot(network_spread, lines)
         scale = log_spread * abs(lam) / LN2
         std["lam"] = float(standard_deviation(scale, lam_shape))

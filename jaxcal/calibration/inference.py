@@ -166,6 +166,18 @@ def predict_cameras(
     return camera, spreads
 
 
+def fusion_spreads(measurements: dict) -> dict:
+    """``{"network", "lines"}``: a model file's measured fusion spreads, or the defaults of
+    :mod:`jaxcal.calibration.fusion` where it carries none."""
+    from jaxcal.calibration.fusion import LINES_LOG_SPREAD, NETWORK_LOG_SPREAD
+
+    lines = measurements.get("lines_log_spread", LINES_LOG_SPREAD)
+    return {
+        "network": float(measurements.get("network_log_spread", NETWORK_LOG_SPREAD)),
+        "lines": tuple((float(n), float(spread)) for n, spread in lines),
+    }
+
+
 class Predictor:
     """A loaded network, jit-compiled once per input shape: ``predictor(images) -> Camera``.
 
@@ -182,6 +194,9 @@ class Predictor:
       spread_shape: ``{name: k}``, the shape of each parameter's error law
         (:mod:`jaxcal.calibration.uncertainty`; ``measurements["spread_shape"]``, 1 where none
         was stored: the Laplace law).
+      fusion_spreads: ``{"network": spread, "lines": table}`` that weigh this network against
+        the plumb lines (:mod:`jaxcal.calibration.fusion`), measured on this model file
+        (``measurements["network_log_spread"]``, ``["lines_log_spread"]``) or the defaults.
       traces: how many times the prediction has been traced (one per new input shape).
     """
 
@@ -201,6 +216,7 @@ class Predictor:
         self.spread_temperature = {n: float(stored.get(n, 1.0)) for n in PARAMETER_NAMES}
         shapes = self.measurements.get("spread_shape", {})
         self.spread_shape = {n: float(shapes.get(n, 1.0)) for n in PARAMETER_NAMES}
+        self.fusion_spreads = fusion_spreads(self.measurements)
         self._mirror = bool(mirror)
         self.checkpoint = checkpoint
         self.net_hw = tuple(int(v) for v in config["image_hw"])

@@ -31,26 +31,45 @@ class Frame:
 
 
 def fused_record(
-    image: np.ndarray, record: dict, *, lam_scale: float | None = None, lam_shape: float = 1.0
+    image: np.ndarray,
+    record: dict,
+    *,
+    lam_scale: float | None = None,
+    lam_shape: float = 1.0,
+    spreads: dict | None = None,
 ) -> dict:
     """A network ``record`` of ``image`` with the image's straight lines fused in
     (:func:`jaxcal.calibration.fusion.fuse_with_lines`: ``lam`` always, ``f`` where the vanishing
     points are trusted; ``K`` is rebuilt from the fused camera). ``lam_scale`` and ``lam_shape``:
     the network's error law of ``lam`` for this image (:mod:`jaxcal.calibration.uncertainty`),
-    where it has spread heads."""
+    where it has spread heads; ``spreads``: the model file's measured fusion spreads
+    (``Predictor.fusion_spreads``), the defaults of :mod:`jaxcal.calibration.fusion` without."""
     from jaxcal.calibration.export import calibration_record
-    from jaxcal.calibration.fusion import fuse_with_lines, fused_std, network_log_spread
+    from jaxcal.calibration.fusion import (
+        LINES_LOG_SPREAD,
+        NETWORK_LOG_SPREAD,
+        fuse_with_lines,
+        fused_std,
+        network_log_spread,
+    )
 
-    spread = network_log_spread(record["lam"], lam_scale)
+    spreads = spreads or {}
+    table = spreads.get("lines", LINES_LOG_SPREAD)
+    spread = network_log_spread(
+        record["lam"], lam_scale, default=spreads.get("network", NETWORK_LOG_SPREAD)
+    )
     fusion = fuse_with_lines(
-        image, *(record[name] for name in ("f", "cx", "cy", "lam")), network_spread=spread
+        image,
+        *(record[name] for name in ("f", "cx", "cy", "lam")),
+        network_spread=spread,
+        table=table,
     )
     fused = calibration_record(
         image.shape[:2], f=fusion["f"], cx=record["cx"], cy=record["cy"], lam=fusion["lam"]
     )
     kept = ("network_f", "vanishing_f", "network_lam", "lines_lam", "n_curves", "weight")
     result = {**record, **fused, "fusion": {key: fusion[key] for key in kept}}
-    fused = fused_std(record, fusion, spread, lam_shape)
+    fused = fused_std(record, fusion, spread, lam_shape, table)
     if fused is not None:
         result["std"], result["interval90"] = fused
     return with_warnings(result)
@@ -118,7 +137,11 @@ def network_records(
                 if fuse:
                     lam_scale = None if scales is None else scales["lam"]
                     yield fused_record(
-                        frame.image, record, lam_scale=lam_scale, lam_shape=shapes.get("lam", 1.0)
+                        frame.image,
+                        record,
+                        lam_scale=lam_scale,
+                        lam_shape=shapes.get("lam", 1.0),
+                        spreads=getattr(predictor, "fusion_spreads", None),
                     )
                 else:
                     yield with_warnings(record, fused=False)
