@@ -20,7 +20,8 @@ process, its contenders timed side by side by :func:`measure.measure` (balanced 
 ratios, 90 % intervals, inconclusive beyond +-10 %); the figure is jaxcal's ratio to the fastest
 PyTorch contender of the cell. A contender that fails to build or run is recorded with its
 error, not dropped silently. Raw records: ``benchmarks/results/sweep/LABEL/CELL.json``;
-``--summarize LABEL`` writes their table to ``benchmarks/results/sweep/LABEL/summary.md``.
+``--summarize LABEL`` writes their table to ``benchmarks/results/sweep/LABEL/summary.md``, after
+the hand-written ``notes.md`` of that folder (how its cells were run) where there is one.
 
     python benchmarks/bench_sweep.py --label 2026-12-25            # every cell, in turn
     python benchmarks/bench_sweep.py --cell 128x384 16 train       # one cell
@@ -236,10 +237,15 @@ def summary_rows(label):
 
 
 def write_summary(label) -> Path:
+    """``summary.md`` of a sweep: its title, the hand-written ``notes.md`` beside the records
+    (how the cells were run) where there is one, and the table of every cell."""
     header = ("network", "batch", "job", "jaxcal / fastest PyTorch (90 %)",
               "img/s jaxcal / peer", "rounds", "load; notes")  # fmt: skip
-    lines = [f"# Sweep {label}", "", "| " + " | ".join(header) + " |",
-             "|" + "---|" * len(header)]  # fmt: skip
+    notes = measure.RESULTS / "sweep" / label / "notes.md"
+    lines = [f"# Sweep {label}", ""]
+    if notes.exists():
+        lines += [notes.read_text().strip(), ""]
+    lines += ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
     lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in summary_rows(label)]
     path = measure.RESULTS / "sweep" / label / "summary.md"
     path.write_text("\n".join(lines) + "\n")
