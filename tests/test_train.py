@@ -346,8 +346,9 @@ def _write_folder(root, n_train=6, n_val=2):
 
 
 CLI_FLAGS = (
-    "--width 4 --stage-sizes 1 1 1 1 --image-hw 32 96 --source-hw 48 160 --batch-size 4 "
-    "--variants 2 --val-images 4 --log-every 1 --checkpoint-every 1000 --no-progress"
+    "--set width=4 --set stage_sizes=[1,1,1,1] --set image_hw=[32,96] --set source_hw=[48,160] "
+    "--set batch_size=4 --set variants=2 --set val_images=4 --set log_every_steps=1 "
+    "--set checkpoint_every_steps=1000 --no-progress"
 ).split()
 
 
@@ -392,9 +393,13 @@ def test_cli_sigterm_saves_and_resume_finishes(tmp_path):
 
 
 def test_cli_bad_input_is_one_line(tmp_path, capsys):
-    code = train.main(["--preset", "smoke", "--batch-size", "5", "--workdir", str(tmp_path)])
+    code = train.main(["--preset", "smoke", "--set", "batch_size=5", "--workdir", str(tmp_path)])
     err = capsys.readouterr().err.strip()
     assert code == 2 and err.count("\n") == 0 and "multiple of variants" in err
+    for bad, message in (("batch-size=5", "not a TrainConfig field"), ("width", "FIELD=VALUE")):
+        assert train.main(["--preset", "smoke", "--set", bad, "--workdir", str(tmp_path)]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.count("\n") == 0 and message in err, err
 
 
 # `python -m jaxcal.train --help` as the command runs it, in a fresh interpreter.
@@ -423,13 +428,10 @@ def test_help_and_argument_parsing_import_no_jax():
 
 def test_parser_choices_are_the_library_names():
     from jaxcal.nn import models
-    from jaxcal.synthesis import synth
     from jaxcal.training import cli as train_cli
     from jaxcal.training import configs
 
     assert sorted(train_cli.PRESET_NAMES) == sorted(configs.PRESETS)
-    assert train_cli.DISTORTION_TARGETS == models.DISTORTION_TARGETS
-    assert train_cli.CAMERA_DRAWS == synth.CAMERA_DRAWS
     assert sorted(train_cli.MODELS) == sorted(models.MODELS)
 
 
@@ -459,14 +461,14 @@ def test_source_focal_sets_the_rendered_intrinsics_of_every_split(tmp_path, monk
 
 
 def test_hand_held_scenes_follow_the_limited_driving_views(tmp_path, monkeypatch):
-    """--handheld-scenes N: the training split is the first --source-records driving views, then
+    """handheld_scenes N: the training split is the first --source-records driving views, then
     one hand-held view of each of the first N scenes, all of them sampled; other splits and the
     driving pool are as without it."""
     from jaxcal.data.streets import split_seeds
 
     monkeypatch.setenv("JAXCAL_CACHE", str(tmp_path))
-    argv = ["--preset", "cpu", "--scenes", "2000", "--source-records", "1500"]
-    args = train.parse_args([*argv, "--handheld-scenes", "300"])
+    argv = ["--preset", "cpu", "--scenes", "2000", "--set", "source_records=1500"]
+    args = train.parse_args([*argv, "--set", "handheld_scenes=300"])
     config = train.resolve_config(args, tmp_path)
     assert config.handheld_scenes == 300
     assert config_from_dict(json.loads(json.dumps(config.to_json_dict()))) == config
@@ -489,11 +491,11 @@ def test_hand_held_scenes_follow_the_limited_driving_views(tmp_path, monkeypatch
 
 
 def test_indoor_scenes_follow_the_hand_held_views(tmp_path, monkeypatch):
-    """--indoor-scenes N: one indoor view (inside the room of each of the first N training
+    """indoor_scenes N: one indoor view (inside the room of each of the first N training
     seeds) after the driving and hand-held views, from a pool of its own."""
     monkeypatch.setenv("JAXCAL_CACHE", str(tmp_path))
-    argv = ["--preset", "cpu", "--scenes", "2000", "--source-records", "1500"]
-    args = train.parse_args([*argv, "--handheld-scenes", "300", "--indoor-scenes", "200"])
+    argv = ["--preset", "cpu", "--scenes", "2000", "--set", "source_records=1500"]
+    args = train.parse_args([*argv, "--set", "handheld_scenes=300", "--set", "indoor_scenes=200"])
     config = train.resolve_config(args, tmp_path)
     assert config_from_dict(json.loads(json.dumps(config.to_json_dict()))) == config
     source = train.make_data_source(config, "train")
@@ -502,11 +504,11 @@ def test_indoor_scenes_follow_the_hand_held_views(tmp_path, monkeypatch):
     assert indoor.render_options == {"viewpoint": "indoor"} and indoor.K == drive.K
     assert [indoor.scene_and_view(k) for k in (0, 199)] == [(1000, 0), (1199, 0)]
     assert len({part.pool_dir() for part in (drive, handheld, indoor)}) == 3
-    alone = train.resolve_config(train.parse_args([*argv, "--indoor-scenes", "200"]), tmp_path)
+    alone = train.resolve_config(train.parse_args([*argv, "--set", "indoor_scenes=200"]), tmp_path)
     assert len(train.make_data_source(alone, "train")) == 1500 + 200
     with pytest.raises(ValueError, match="indoor_scenes must be >= 0"):
         dataclasses.replace(config, indoor_scenes=-1).validate()
-    above = train.parse_args([*argv, "--indoor-scenes", "200", "--overlook-scenes", "100"])
+    above = train.parse_args([*argv, "--set", "indoor_scenes=200", "--set", "overlook_scenes=100"])
     parts = train.make_data_source(train.resolve_config(above, tmp_path), "train")._sources
     assert [part.render_options for part in parts[1:]] == [
         {"viewpoint": "indoor"},
@@ -547,7 +549,7 @@ def test_supersampled_training_images_are_the_box_filtered_warp():
         dataclasses.replace(CONFIG, supersample=0).validate()
 
 
-def test_mirrored_training_images_carry_their_mirrored_principal_point():
+def test_mirrored_training_images_carry_their_mirrored_principal_point(tmp_path):
     batch = _texture_batch()
     plain = dataclasses.replace(CONFIG, augment=AugmentConfig.none())
     key = jax.random.key(4)
@@ -566,7 +568,7 @@ def test_mirrored_training_images_carry_their_mirrored_principal_point():
         np.testing.assert_array_equal(mirrored_labels[name], labels[name])
     with pytest.raises(ValueError, match="mirror must be a probability"):
         dataclasses.replace(CONFIG, mirror=1.5).validate()
-    assert train.parse_args(["--mirror", "0.5"]).mirror == 0.5
+    assert train.resolve_config(train.parse_args(["--set", "mirror=0.5"]), tmp_path).mirror == 0.5
 
 
 def test_workdir_may_be_a_symlink_to_a_folder_not_made_yet(tmp_path):
@@ -600,8 +602,8 @@ def test_focal_range_widens_the_synthesis_but_not_the_heads(tmp_path):
         with_focal_range(CONFIG, 0.9, 0.5).validate()
 
 
-def test_camera_draw_flag_reaches_the_train_step_but_not_validation(tmp_path):
-    args = train.parse_args(["--preset", "smoke", "--camera-draw", "f_first"])
+def test_camera_draw_reaches_the_train_step_but_not_validation(tmp_path):
+    args = train.parse_args(["--preset", "smoke", "--set", "camera_draw=f_first"])
     config = train.resolve_config(args, tmp_path)
     assert config.camera_draw == "f_first" and train.PRESETS["smoke"].camera_draw == "lam_first"
     assert config_from_dict(json.loads(json.dumps(config.to_json_dict()))) == config
@@ -610,29 +612,33 @@ def test_camera_draw_flag_reaches_the_train_step_but_not_validation(tmp_path):
         dataclasses.replace(CONFIG, camera_draw="f").validate()
 
 
-def test_sharpen_flag_adds_to_the_chosen_augmentation_and_survives_resume(tmp_path):
-    args = train.parse_args(["--preset", "cpu", "--sharpen", "0.5"])
+def test_sharpen_adds_to_the_chosen_augmentation_and_survives_resume(tmp_path):
+    args = train.parse_args(["--preset", "cpu", "--set", "augment.p_sharpen=0.5"])
     config = train.resolve_config(args, tmp_path)
     assert config.augment == dataclasses.replace(train.PRESETS["cpu"].augment, p_sharpen=0.5)
-    args = train.parse_args(["--preset", "smoke", "--augment", "none", "--sharpen", "1"])
+    args = train.parse_args(["--preset", "smoke", "--set", "augment=none"])
+    assert train.resolve_config(args, tmp_path).augment == AugmentConfig.none()
+    args = train.parse_args(
+        ["--preset", "smoke", "--set", "augment=none", "--set", "augment.p_sharpen=1"]
+    )
     config = train.resolve_config(args, tmp_path)
     assert config.augment == dataclasses.replace(AugmentConfig.none(), p_sharpen=1.0)
     (tmp_path / "config.json").write_text(json.dumps({"config": config.to_json_dict()}))
     resumed = train.resolve_config(train.parse_args(["--resume"]), tmp_path)
     assert resumed.augment == config.augment
     with pytest.raises(ValueError, match="AugmentConfig.p_sharpen"):
-        train.resolve_config(train.parse_args(["--sharpen", "2"]), tmp_path)
+        train.resolve_config(train.parse_args(["--set", "augment.p_sharpen=2"]), tmp_path)
 
 
-def test_input_blur_flag_blurs_the_training_images_and_survives_resume(tmp_path):
+def test_input_blur_blurs_the_training_images_and_survives_resume(tmp_path):
     config = train.resolve_config(
-        train.parse_args(["--preset", "smoke", "--input-blur", "1"]), tmp_path
+        train.parse_args(["--preset", "smoke", "--set", "input_blur=1"]), tmp_path
     )
     assert config.input_blur == 1.0
     (tmp_path / "config.json").write_text(json.dumps({"config": config.to_json_dict()}))
     assert train.resolve_config(train.parse_args(["--resume"]), tmp_path).input_blur == 1.0
     with pytest.raises(ValueError, match="input_blur must be in"):
-        train.resolve_config(train.parse_args(["--input-blur", "4"]), tmp_path)
+        train.resolve_config(train.parse_args(["--set", "input_blur=4"]), tmp_path)
     # The training images are the unblurred ones through jaxcal.synthesis.resolution.blur_to, each
     # at its
     # own magnification (f over its source's focal length).
@@ -728,7 +734,7 @@ def test_recipe_is_its_preset_with_fields_replaced(tmp_path):
         "augment": {"p_jpeg": 0.25},
     }))  # fmt: skip
     config = train.resolve_config(
-        train.parse_args(["--recipe", str(recipe), "--lr", "3e-4"]), tmp_path / "run"
+        train.parse_args(["--recipe", str(recipe), "--set", "learning_rate=3e-4"]), tmp_path / "run"
     )
     assert config.spread and config.real_sources == ("panoramas:~/pool",)
     assert config.learning_rate == 3e-4 and config.width == 16
@@ -758,14 +764,18 @@ def test_real_sources_follow_the_rendered_views(tmp_path, monkeypatch):
         "cpu",
         "--scenes",
         "1000",
-        "--source-records",
-        "10",
-        "--panorama-views",
-        "3",
-        "--real-source",
-        f"panoramas:{tmp_path / 'real' / 'panoramas'}",
-        "--real-source",
-        f"photos:{tmp_path / 'real' / 'photos'}",
+        "--set",
+        "source_records=10",
+        "--set",
+        "panorama_views=3",
+        "--set",
+        "real_sources="
+        + json.dumps(
+            [
+                f"panoramas:{tmp_path / 'real' / 'panoramas'}",
+                f"photos:{tmp_path / 'real' / 'photos'}",
+            ]
+        ),
     ]
     config = train.resolve_config(train.parse_args(argv), tmp_path / "run")
     source = train.make_data_source(config, "train")

@@ -275,7 +275,7 @@ def main(argv=None) -> int:
         "--viewpoint",
         default="drive",
         choices=VIEWPOINTS,
-        help="where the cameras stand and look (jaxcal.scenes.VIEWPOINTS; as --handheld-scenes)",
+        help="where the cameras stand and look (jaxcal.scenes.VIEWPOINTS)",
     )
     parser.add_argument("--workers", type=int, default=0, help="rendering processes")
     args = parser.parse_args(argv)

@@ -9,6 +9,7 @@ command line) into its workdir and every checkpoint.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 
 from jaxcal.nn import models
@@ -260,6 +261,36 @@ def with_train_scenes(config: TrainConfig, n_scenes: int) -> TrainConfig:
     return dataclasses.replace(config, source_options=tuple(options.items()))
 
 
+def with_overrides(config: TrainConfig, items) -> TrainConfig:
+    """``config`` with each ``"FIELD=VALUE"`` of ``items`` applied in order (``python -m
+    jaxcal.train --set``): ``VALUE`` parsed as JSON, else taken as a string; ``augment.NAME``
+    sets one :class:`AugmentConfig` field, ``augment=none`` and ``augment=default`` the whole of
+    it. A field that does not exist, or a value it cannot take, raises ``ValueError``."""
+    values = config.to_json_dict()
+    augment_fields = {f.name for f in dataclasses.fields(AugmentConfig)}
+    for item in items:
+        key, sep, raw = str(item).partition("=")
+        if not sep or not key:
+            raise ValueError(f"--set {item!r}: expected FIELD=VALUE")
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        if key == "augment" and value in ("none", "default"):
+            chosen = AugmentConfig.none() if value == "none" else AugmentConfig()
+            values["augment"] = chosen.to_json_dict()
+        elif key.startswith("augment.") and key[len("augment.") :] in augment_fields:
+            values["augment"] = {**values["augment"], key[len("augment.") :]: value}
+        elif key in values and key != "preset":
+            values[key] = value
+        else:
+            raise ValueError(f"--set {key}: not a TrainConfig field (jaxcal.training.configs)")
+    try:
+        return config_from_dict(values).validate()
+    except (TypeError, ValueError) as error:
+        raise ValueError(f"--set: {error}") from None
+
+
 def config_from_dict(values: dict) -> TrainConfig:
     """Inverse of :meth:`TrainConfig.to_json_dict`; unknown keys raise ``ValueError``."""
     fields = {f.name for f in dataclasses.fields(TrainConfig)}
@@ -286,34 +317,10 @@ PRESETS = {
     # Zhuang et al. 2019, Sec. IV-C: 320x960, batch 40, Adam 1e-3, L1 weight 1.0 per parameter,
     # 6 epochs of 10 synthetic images per source image.
     "paper": TrainConfig(preset="paper"),
-    # Two CPU cores, at most two hours (measured: 58 min for DeepSup on one core while MultiTask
-    # trained on the other). From scratch (no ImageNet weights here) the budget that matters is
-    # images seen, so the preset buys as many as it can:
-    # - ResNet-34's depth and layout at a quarter width (16) on 64x192 inputs (1:3, KITTI's
-    #   aspect): measured ~80 img/s per core, against ~7 for width 32 at 128x384. The first
-    #   design (width 32, 128x384) was trained for 1650 steps (26K images) and had learnt almost
-    #   nothing (median relative error lam 0.41, f 0.13: a constant guess gives 0.46, 0.15), so
-    #   the resolution went down for eleven times the images; lens curvature is a
-    #   low-frequency cue and survives the downscale;
-    # - sources rendered at 320x830 with f_px / W = 0.35 (110 degrees across), 2000 views (1000
-    #   street scenes x 2), each giving ~140 synthetic images over 14 epochs with fresh cameras:
-    #   from KITTI-like sources no camera with f < 0.64 is feasible, and KITTI's own camera
-    #   (f 0.58, lam -0.39) needs f >= 0.78; from these, 96 % of the paper's box is reachable
-    #   (docs/synthesis.md);
-    # - the distortion head regresses lam_image = lam / f**2, what the pixels show
-    # (jaxcal.nn.models):
-    #   in an A/B from the same start it reached a lower lam error than regressing lam;
-    # - batch 32 = 16 sources x 2 cameras, Adam at the paper's 1e-3 with 200 warmup steps and a
-    #   cosine decay to 0 over 14 epochs of 10 images per source (8750 steps, 280K images): in a
-    #   fixed budget the decay buys the final accuracy that a constant rate leaves on the table;
-    #   the shipped model went on with --init jaxcal:RUN --epochs 25 (another 500K images);
-    # - photometric augmentation (jaxcal.synthesis.augment defaults) for the step from rendered to
-    # real.
-    # What it reaches (jaxcal/assets/MODEL_CARD.md; the shipped model went on to sharp sources,
-    # then --scenes 4000 and 8000 with --mirror 0.5, then 400x1040 sources, which no training
-    # image magnifies at this input, where 320x830 ones are magnified 1.19x at f 1.8): absolute
-    # lam error 0.09-0.13 (a constant guess: 0.25), f median relative error 0.07-0.13; the
-    # principal point is not learnt.
+    # Two CPU cores, about an hour from scratch: ResNet-34's depth at a quarter width (16) on
+    # 64x192 inputs (1:3, KITTI's aspect), the lam / f^2 distortion target, sources rendered at
+    # 110 degrees across so that most of the paper's camera box is feasible; how it was chosen
+    # and what it reaches: docs/history.md, "The cpu preset".
     "cpu": TrainConfig(
         preset="cpu",
         width=16,

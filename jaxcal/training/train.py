@@ -5,7 +5,7 @@ What one step does (all inside one ``jax.jit``, the state donated):
     key = fold_in(run_key, step)
     images, cameras = jaxcal.synthesize(key, uint8 sources, K, out_hw, variants=...)  # on device
     images, cameras = mirror (--mirror P) and photometric augmentation (--augment, --sharpen)
-    images = every image blurred to one sharpness (--input-blur SIGMA; jaxcal.synthesis.resolution)
+    images = every image blurred to one sharpness (input_blur; jaxcal.synthesis.resolution)
     predictions = model(images, train=True)        # DeepSup or MultiTask (jaxcal.nn.models)
     loss = sum over (cx, cy, f, lam[, lam_image]) of mean |prediction - label| / range width
     Adam update (optax)
@@ -76,7 +76,7 @@ from jaxcal.data import loader
 from jaxcal.data.loader import InMemoryDataSource
 from jaxcal.nn import checkpoints, compilation, models
 from jaxcal.synthesis import resolution
-from jaxcal.synthesis.augment import AugmentConfig, augment
+from jaxcal.synthesis.augment import augment
 from jaxcal.synthesis.synth import SynthesisRanges, centred_intrinsics, random_mirror
 from jaxcal.training.cli import parse_args
 from jaxcal.training.configs import (
@@ -84,6 +84,7 @@ from jaxcal.training.configs import (
     TrainConfig,
     config_from_dict,
     with_focal_range,
+    with_overrides,
     with_train_scenes,
 )
 
@@ -1027,20 +1028,13 @@ def _round_up(n: int, multiple: int) -> int:
 
 
 def resolve_config(args: argparse.Namespace, workdir: pathlib.Path) -> TrainConfig:
-    """The preset with the flags given; with ``--resume``, the workdir's stored config instead
-    of the preset."""
-    overrides = {
+    """The recipe or preset with ``--set`` and the flags applied; with ``--resume``, the
+    workdir's stored config instead of the preset."""
+    flags = {
         f.name: getattr(args, f.name)
         for f in dataclasses.fields(TrainConfig)
         if f.name != "preset" and getattr(args, f.name, None) is not None
     }
-    for name in ("image_hw", "source_hw", "stage_sizes", "real_sources"):
-        if name in overrides:
-            overrides[name] = tuple(overrides[name])
-    if args.augment_mode is not None:
-        overrides["augment"] = (
-            AugmentConfig() if args.augment_mode == "default" else (AugmentConfig.none())
-        )
     config_path = workdir / "config.json"
     if args.resume and config_path.exists():
         base = config_from_dict(json.loads(config_path.read_text())["config"])
@@ -1048,10 +1042,7 @@ def resolve_config(args: argparse.Namespace, workdir: pathlib.Path) -> TrainConf
         base = read_recipe(args.recipe)
     else:
         base = PRESETS[args.preset]
-    config = dataclasses.replace(base, **overrides)
-    if args.sharpen is not None:
-        augment_config = dataclasses.replace(config.augment, p_sharpen=args.sharpen)
-        config = dataclasses.replace(config, augment=augment_config)
+    config = with_overrides(dataclasses.replace(base, **flags), args.overrides)
     if args.focal_range is not None:
         config = with_focal_range(config, *args.focal_range)
     if args.scenes is not None:
