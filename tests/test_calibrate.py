@@ -9,7 +9,7 @@ import pytest
 from test_inference import write_tiny_checkpoint
 from test_lines import _supersampled_line_image, line_image, manhattan_image
 
-from jaxcal.calibration import calibrate, export, lines
+from jaxcal.calibration import calibrate, export, inputs, lines, undistortion
 from jaxcal.calibration.lines import lam_from_k_diag
 from jaxcal.geometry.camera import Camera
 from jaxcal.geometry.warp import distort_image
@@ -390,7 +390,7 @@ def test_inputs_expand_recursively_sorted_with_globs(tmp_path):
         (tmp_path / name).parent.mkdir(parents=True, exist_ok=True)
         (tmp_path / name).write_bytes(b"")
     (tmp_path / "clip.mp4").write_bytes(b"")
-    sources = calibrate.expand_inputs([str(tmp_path), str(tmp_path / "*.mp4")])
+    sources = inputs.expand_inputs([str(tmp_path), str(tmp_path / "*.mp4")])
     names = [(s.path.relative_to(tmp_path).as_posix(), s.kind) for s in sources]
     assert names == [("a.png", "image"), ("b/1.PNG", "image"), ("b/2.jpg", "image"),
                      ("clip.mp4", "video")]  # fmt: skip
@@ -400,9 +400,9 @@ def test_inputs_expand_recursively_sorted_with_globs(tmp_path):
 def test_alpha_zero_keeps_only_valid_pixels_and_one_keeps_every_source_pixel(alpha):
     hw = (90, 160)
     camera = Camera(0.7, 0.52, 0.48, -0.4)
-    new_camera = calibrate.undistorted_camera(camera, hw, alpha)
+    new_camera = undistortion.undistorted_camera(camera, hw, alpha)
     image = np.full((*hw, 3), 255, np.uint8)
-    _, valid = jax.jit(calibrate.undistort_to)(image, camera, new_camera)
+    _, valid = jax.jit(undistortion.undistort_to)(image, camera, new_camera)
     valid = np.asarray(valid)
     if alpha == 0.0:
         assert valid.all()

@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from jaxcal import validation
-from jaxcal.calibration import calibrate
+from jaxcal.calibration import calibrate, inputs
 from jaxcal.nn import checkpoints
 
 POLL_TIMEOUT_S = 60
@@ -96,7 +96,7 @@ def test_killed_writer_leaves_complete_images_and_ignored_temporaries(tmp_path):
     # The half-written fourth frame stays under a hidden .tmp name that no reader takes.
     (leftover,) = set(names) - set(images)
     assert leftover.startswith(".frame_000003.png.") and leftover.endswith(".tmp")
-    found = sorted(source.path.name for source in calibrate.expand_inputs([str(out)]))
+    found = sorted(source.path.name for source in inputs.expand_inputs([str(out)]))
     assert found == images
 
 
