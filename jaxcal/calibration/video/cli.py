@@ -70,7 +70,16 @@ def refine_aggregate(aggregate: dict, frames, records, *, progress=None) -> tupl
     if result.method == "bundle_adjusted" and "std" in aggregate:
         # What the bundle adjustment refined carries its covariance's std, the rest the frames'.
         out["std"] = {n: result.std.get(n) or aggregate["std"][n] for n in aggregate["std"]}
+        if "interval90" in aggregate:
+            # The covariance's errors are Gaussian: the 90 % half-width is 1.645 std.
+            out["interval90"] = {
+                n: GAUSSIAN_90 * result.std[n] if result.std.get(n) else aggregate["interval90"][n]
+                for n in aggregate["interval90"]
+            }
     return out, result
+
+
+GAUSSIAN_90 = 1.6449  # the 95th percentile of the unit normal
 
 
 def _value(value, fmt: str) -> str:
