@@ -27,11 +27,17 @@ def json_ready(value):
     return value
 
 
+def without_home(text: str) -> str:
+    """``text`` with the user's home folder written ``~``, so results name no machine's paths."""
+    return text.replace(str(Path.home()), "~")
+
+
 def write_outputs(out: Path, results: dict, table: str) -> None:
     """``results.json`` and ``table.md`` in ``out``."""
     out.mkdir(parents=True, exist_ok=True)
-    (out / "table.md").write_text(table)
-    (out / "results.json").write_text(json.dumps(json_ready(results), indent=1) + "\n")
+    (out / "table.md").write_text(without_home(table))
+    text = json.dumps(json_ready(results), indent=1) + "\n"
+    (out / "results.json").write_text(without_home(text))
 
 
 def publish(out: Path, prog: str, argv: list[str], results: dict, markdown_table) -> dict:

@@ -33,6 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
+from experiments.calibration.report import without_home
 from jaxcal.calibration import uncertainty
 from jaxcal.calibration.fusion import RELIABLE_F_INTERVAL as RELIABLE_F_SPREAD
 from jaxcal.geometry.camera import PARAMETER_NAMES
@@ -287,8 +288,8 @@ def main(argv=None) -> int:
         "reliable_f_spread": RELIABLE_F_SPREAD,
         "sets": report_sets(measured, predictor.spread_shape, sets if args.fusion else None),
     }
-    (out / "spreads.json").write_text(json.dumps(report, indent=1) + "\n")
-    (out / "spreads.md").write_text(markdown(report))
+    (out / "spreads.json").write_text(without_home(json.dumps(report, indent=1) + "\n"))
+    (out / "spreads.md").write_text(without_home(markdown(report)))
     reliability_figure(report, out / "reliability.png")
     print(markdown(report))
     return 0
