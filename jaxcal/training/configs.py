@@ -178,7 +178,10 @@ class TrainConfig:
         if self.source_focal is not None and not 0.05 <= self.source_focal <= 5.0:
             raise ValueError(f"source_focal must be in [0.05, 5], not {self.source_focal}")
         if self.source_focal is not None and self.data != "streets":
-            raise ValueError(f"source_focal applies to rendered streets only, not {self.data!r}")
+            raise ValueError(
+                f"source_focal applies to rendered streets only, not {self.data!r} "
+                "(--set source_focal=null)"
+            )
         if not 1 <= self.source_render_scale <= 4:
             raise ValueError(
                 f"source_render_scale must be an integer in [1, 4], got {self.source_render_scale}"
@@ -266,6 +269,8 @@ def with_overrides(config: TrainConfig, items) -> TrainConfig:
     jaxcal.train --set``): ``VALUE`` parsed as JSON, else taken as a string; ``augment.NAME``
     sets one :class:`AugmentConfig` field, ``augment=none`` and ``augment=default`` the whole of
     it. A field that does not exist, or a value it cannot take, raises ``ValueError``."""
+    if not items:
+        return config
     values = config.to_json_dict()
     augment_fields = {f.name for f in dataclasses.fields(AugmentConfig)}
     for item in items:
