@@ -402,13 +402,13 @@ def test_cli_bad_input_is_one_line(tmp_path, capsys):
         assert err.count("\n") == 0 and message in err, err
 
 
-# `python -m jaxcal.train --help` as the command runs it, in a fresh interpreter.
+# `python -m MODULE --help` as the command runs it, in a fresh interpreter.
 HELP_WITHOUT_JAX = textwrap.dedent(
     """
     import runpy, sys
-    sys.argv = ["jaxcal.train", "--help"]
+    sys.argv = [sys.argv[1], "--help"]
     try:
-        runpy.run_module("jaxcal.train", run_name="__main__")
+        runpy.run_module(sys.argv[0], run_name="__main__")
     except SystemExit as done:
         assert done.code == 0, done.code
     loaded = sorted(m for m in sys.modules if m.split(".")[0] in ("jax", "flax", "optax"))
@@ -417,13 +417,17 @@ HELP_WITHOUT_JAX = textwrap.dedent(
 )
 
 
-def test_help_and_argument_parsing_import_no_jax():
+@pytest.mark.parametrize(
+    "module, usage",
+    [("jaxcal.train", "--preset {cpu,paper,smoke}"), ("jaxcal.calibrate", "--refine")],
+)
+def test_help_and_argument_parsing_import_no_jax(module, usage):
     done = subprocess.run(
-        [sys.executable, "-c", HELP_WITHOUT_JAX], env=_subprocess_env(), capture_output=True,
-        text=True, timeout=60,
+        [sys.executable, "-c", HELP_WITHOUT_JAX, module], env=_subprocess_env(),
+        capture_output=True, text=True, timeout=60,
     )  # fmt: skip
     assert done.returncode == 0, done.stderr[-3000:]
-    assert "--preset {cpu,paper,smoke}" in done.stdout
+    assert usage in done.stdout
 
 
 def test_parser_choices_are_the_library_names():

@@ -14,7 +14,7 @@ from collections.abc import Iterator
 
 import numpy as np
 
-from jaxcal.geometry.camera import PARAMETER_NAMES
+from jaxcal.geometry import PARAMETER_NAMES
 
 METHODS = ("network", "fused", "lines", "lines+ovp")
 NETWORK_METHODS = ("network", "fused")

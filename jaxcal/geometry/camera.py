@@ -19,9 +19,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from jaxcal.geometry import PARAMETER_NAMES
 from jaxcal.geometry.distortion import distort, undistort
-
-PARAMETER_NAMES = ("f", "cx", "cy", "lam")
 
 
 @jax.tree_util.register_dataclass
