@@ -4,8 +4,9 @@ model card.
 ``python -m experiments.summary RESULTS [--model NAME] [--write FILE]`` reads
 ``RESULTS/<set>/<model>/results.json`` (``python -m experiments.calibration --out``, one folder
 per test set and model) and prints, per set, the median relative errors of ``f`` and ``lam``
-(``lam``'s absolute error where every true ``lam`` is 0) of the network alone, ``calibrate``'s
-default (the network fused with the plumb lines) and a constant guess, and the correlation of
+(``lam``'s absolute error where every true ``lam`` is 0) of the network alone, the hand-crafted
+baseline (plumb lines and orthogonal vanishing points), ``calibrate``'s default (the network
+fused with the plumb lines) and a constant guess, and the correlation of
 the network's ``f`` with the truth. ``--write FILE`` replaces the lines between
 ``<!-- results:begin -->`` and ``<!-- results:end -->`` of ``FILE`` with the table.
 """
@@ -19,7 +20,12 @@ from pathlib import Path
 import numpy as np
 
 BEGIN, END = "<!-- results:begin -->", "<!-- results:end -->"
-METHODS = (("deepsup", "network"), ("deepsup_fused", "calibrate (fused)"), ("constant", "constant"))
+METHODS = (
+    ("deepsup", "network"),
+    ("handcrafted", "plumb lines + VPs"),
+    ("deepsup_fused", "calibrate (fused)"),
+    ("constant", "constant"),
+)
 
 
 def _errors(method: dict) -> tuple[float | None, float | None, str]:
@@ -58,8 +64,11 @@ def rows(results: Path, model: str) -> list[str]:
                     cells.append("-")
                     continue
                 f, lam, kind = _errors(method)
-                lam_text = "-" if lam is None else f"{lam:.3f}" + (" abs" if kind == "abs" else "")
-                cells.append(f"{f:.3f} / {lam_text}" if f is not None else f"- / {lam_text}")
+                # A median is None where most images got no estimate (the hand-crafted
+                # baseline without lines or vanishing points): a failure, not a number.
+                suffix = " abs" if kind == "abs" else ""
+                lam_text = "fail" if lam is None else f"{lam:.3f}{suffix}"
+                cells.append(f"{'fail' if f is None else f'{f:.3f}'} / {lam_text}")
             r = focal_correlation(test_set)
             correlation = "-" if r is None else f"{r:+.2f}"
             count = len(test_set["labels"])
