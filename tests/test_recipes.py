@@ -19,7 +19,8 @@ SHIPPED_CHAIN = RECIPES / "shipped" / "chain.json"
 
 @pytest.mark.parametrize("path", sorted(RECIPES.rglob("*.json")), ids=lambda p: p.name)
 def test_every_recipe_parses(path):
-    if path.name == "chain.json":
+    if path.name.endswith("chain.json"):  # a chain: its recipes read and its stages linked
+        assert chain.read_chain(path)
         return
     assert read_recipe(path).preset in ("cpu", "paper", "smoke")
 
