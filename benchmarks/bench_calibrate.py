@@ -205,11 +205,12 @@ def child(photo: str) -> None:
     import numpy as np
 
     from jaxcal.calibration import fusion, inference, pipeline
+    from jaxcal.calibration.inputs import read_image
 
     lap("import_inference_s")
     predictor = inference.load_predictor()
     lap("load_predictor_s")
-    image = cli.read_image(Path(photo))
+    image = read_image(Path(photo))
     lap("read_image_s")
     for step in ("first_prediction_s", "second_prediction_s"):
         camera, _ = pipeline.estimate_batch(predictor, [image])

@@ -58,3 +58,18 @@ def test_measure_runs_each_contender_in_every_round():
     assert [len(v) for v in record["images_per_second"].values()] == [4, 4]
     assert sorted(map(tuple, record["orders"])) == [("x", "y"), ("x", "y"), ("y", "x"), ("y", "x")]
     assert counts["x"] == counts["y"] == 2 + 4 * 2  # warm-up and calibration, then untimed+timed
+
+
+def test_the_cold_start_child_times_every_step_of_the_command(capsys):
+    # bench_calibrate's child does what `python -m jaxcal.calibrate` does, step by step: it
+    # must keep up with the command's modules (it broke once when read_image moved).
+    import json
+
+    import bench_calibrate
+
+    root = Path(__file__).resolve().parents[1]
+    bench_calibrate.child(str(root / "jaxcal" / "assets" / "example_drive.jpg"))
+    times = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
+    steps = ("import_calibrate_s", "load_predictor_s", "read_image_s", "first_prediction_s",
+             "second_prediction_s", "fusion_s")  # fmt: skip
+    assert all(times[step] >= 0 for step in steps), times
