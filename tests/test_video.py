@@ -193,8 +193,10 @@ def test_calibrate_refine_prints_writes_and_exports_the_refinement(
     for i, frame in enumerate(turning):
         cv2.imwrite(str(folder / f"{i:03d}.png"), frame[..., ::-1])
     json_path, export = tmp_path / "out.json", tmp_path / "camera.txt"
+    # The network sees the first 20 frames; the bundle adjustment must see all 40.
     argv = [str(folder), "--sequence", "--refine", "--checkpoint", checkpoint, "--method",
-            "network", "--json", str(json_path), "--export", str(export)]  # fmt: skip
+            "network", "--sequence-frames", "20", "--json", str(json_path), "--export",
+            str(export)]  # fmt: skip
     code = calibrate.main(argv)
     out, err = capsys.readouterr()
     assert code == 0, err

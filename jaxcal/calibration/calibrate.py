@@ -501,7 +501,6 @@ def run(args) -> int:
             aggregate, refinement = video_cli.refine_aggregate(
                 aggregate,
                 iter_frames(sources, **again),
-                records,
                 progress=video_cli.rich_progress(bar),
             )
         for warning in refinement.warnings:

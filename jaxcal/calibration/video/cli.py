@@ -42,20 +42,18 @@ def rich_progress(bar):
     return stage
 
 
-def refine_aggregate(aggregate: dict, frames, records, *, progress=None) -> tuple[dict, object]:
-    """``aggregate`` with the camera :func:`jaxcal.calibration.video.calibrate_video` gives the
-    ``frames`` (:class:`jaxcal.calibration.pipeline.Frame`s in order) that have a record, started
-    from it;
-    and the
-    :class:`VideoCalibration`."""
+def refine_aggregate(aggregate: dict, frames, *, progress=None) -> tuple[dict, object]:
+    """``aggregate`` with the camera :func:`jaxcal.calibration.video.calibrate_video` gives
+    ``frames`` (:class:`jaxcal.calibration.pipeline.Frame` s in order), started from it, and the
+    :class:`VideoCalibration`. Every frame read goes to the bundle adjustment, not only the
+    first ones the network saw: a turn late in the video is what fixes ``f``."""
     from jaxcal.calibration.export import camera_record
     from jaxcal.calibration.video.calibration import calibrate_video, check_one_camera
     from jaxcal.geometry.camera import Camera
 
     if aggregate.get("f") is None or aggregate.get("lam") is None:
         raise ValueError("--refine starts from a full camera: this method gives no f or lam")
-    calibrated = {record["path"] for record in records}
-    frames = [frame for frame in frames if frame.name in calibrated]
+    frames = list(frames)
     names = [frame.name for frame in frames]
     check_one_camera([Path(name) for name in names if "#frame=" not in name])
     initial = Camera(*(float(aggregate[n]) for n in ("f", "cx", "cy", "lam")))
