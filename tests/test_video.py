@@ -27,6 +27,7 @@ from jaxcal.calibration.video.calibration import (  # noqa: E402
     MIN_REGISTERED_FRACTION,
     VideoCalibration,
     check_frames,
+    refinement_holds,
 )
 from jaxcal.geometry.camera import Camera  # noqa: E402
 
@@ -136,6 +137,20 @@ def test_window_motion_tells_a_turn_from_forward_motion():
     assert turn["verdict"] == "observable"
     assert turn["max_rotation_deg"] == pytest.approx(90 / 59 * 10, rel=1e-6)
     assert motion.off_axis_deg(np.eye(4), np.eye(4)) == 0.0
+
+
+def test_a_refinement_is_kept_only_where_it_fixed_the_camera():
+    start = Camera(0.908, 0.466, 0.532, -0.246)
+    good = Camera(0.88, 0.466, 0.532, -0.24)
+    assert refinement_holds(good, start, f_std=0.002)
+    assert refinement_holds(Camera(0.55, 0.5, 0.5, -0.3), Camera(0.68, 0.5, 0.5, -0.3), 0.001)
+    # A rendered drive's bundle adjustment collapsed to f 0.244, lam 0, and gave no covariance.
+    collapsed = Camera(0.244, 0.466, 0.532, -0.007)
+    assert not refinement_holds(collapsed, start, f_std=None)
+    assert not refinement_holds(collapsed, start, f_std=0.001)  # moved 3.7x: another minimum
+    assert not refinement_holds(good, start, f_std=None)  # no covariance: nothing is fixed
+    assert not refinement_holds(good, start, f_std=0.1)  # 11 % std: not fixed
+    assert not refinement_holds(Camera(0.88, 0.5, 0.5, -2.5), start, f_std=0.002)
 
 
 # ---- bad inputs ----------------------------------------------------------------------------------

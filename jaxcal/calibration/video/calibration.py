@@ -47,6 +47,10 @@ MIN_MODEL_FRAMES = 20
 # (relative standard deviation) is not fixed by the video; a turn in a rendered drive fixes it
 # to a few tenths of a per cent.
 MAX_FOCAL_REL_STD = 0.05
+# A refinement that moves f by more than this factor from the single-frame estimate fell into
+# another minimum (a rendered drive's collapsed from 0.91 to 0.24, lam to 0): the network's f is
+# within about 20 % on the drives, and a real correction stays inside this bound.
+MAX_FOCAL_CHANGE = 1.5
 LAM_RANGE = (-2.0, 1.0)  # beyond, the division model's refinement ran away
 VIDEO_SUFFIXES = frozenset({".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg"})
 IMAGE_SUFFIXES = frozenset({".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm"})
@@ -447,6 +451,17 @@ def _text(value) -> str:
     return "unknown" if value is None else f"{value:.3g}"
 
 
+def refinement_holds(refined: Camera, initial: Camera, f_std: float | None) -> bool:
+    """Whether the bundle adjustment fixed the camera it refined from ``initial``: ``f``'s
+    standard deviation known and within :data:`MAX_FOCAL_REL_STD` of ``f`` (no covariance, a
+    singular problem, fixes nothing), ``f`` within :data:`MAX_FOCAL_CHANGE` of the start and
+    ``lam`` inside :data:`LAM_RANGE`."""
+    f, start = float(refined.f), float(initial.f)
+    fixed = f_std is not None and f_std <= MAX_FOCAL_REL_STD * f
+    near = f > 0 and abs(math.log(f / start)) <= math.log(MAX_FOCAL_CHANGE)
+    return fixed and near and LAM_RANGE[0] <= float(refined.lam) <= LAM_RANGE[1]
+
+
 def _result(models, spec, initial: Camera, hw, used: int, provenance: dict) -> VideoCalibration:
     keep = "keeping the single-frame estimate"
     largest = int(models[0].num_reg_images()) if models else 0
@@ -481,11 +496,11 @@ def _result(models, spec, initial: Camera, hw, used: int, provenance: dict) -> V
         )
     error = colmap.reprojection_error_px(model)
     std = _std(colmap.intrinsics_covariance(model, spec), hw, spec)
-    unfixed = std["f"] is not None and std["f"] > MAX_FOCAL_REL_STD * float(refined.f)
-    if unfixed or not LAM_RANGE[0] <= float(refined.lam) <= LAM_RANGE[1]:
+    if not refinement_holds(refined, initial, std["f"]):
         warning = (
-            f"the bundle adjustment did not fix the camera (f {float(refined.f):.3f}, lam "
-            f"{float(refined.lam):+.3f}, f std {_text(std['f'])}); {keep}"
+            f"the bundle adjustment did not fix the camera (f {float(refined.f):.3f} from "
+            f"{float(initial.f):.3f}, lam {float(refined.lam):+.3f}, f std {_text(std['f'])}); "
+            f"{keep}"
         )
         provenance["drifted_camera"] = camera_fields(refined)
         return _single_frame(
