@@ -67,6 +67,16 @@ RELIABLE_F_INTERVAL = 0.25
 VANISHING_MIN_SUPPORT = 2.0
 
 
+def measured_spreads(measurements: dict) -> dict:
+    """``{"network", "lines"}``: a model file's measured fusion spreads (its metadata's
+    ``network_log_spread`` and ``lines_log_spread``), the defaults above where it carries none."""
+    lines = measurements.get("lines_log_spread", LINES_LOG_SPREAD)
+    return {
+        "network": float(measurements.get("network_log_spread", NETWORK_LOG_SPREAD)),
+        "lines": tuple((float(n), float(spread)) for n, spread in lines),
+    }
+
+
 def network_log_spread(
     lam: float, lam_scale: float | None, default: float = NETWORK_LOG_SPREAD
 ) -> float:

@@ -24,6 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from jaxcal.calibration.fusion import measured_spreads
 from jaxcal.geometry.camera import PARAMETER_NAMES, Camera, aspect_crop_box, mirrored_cx
 from jaxcal.nn import compilation, models
 from jaxcal.synthesis import resolution
@@ -166,18 +167,6 @@ def predict_cameras(
     return camera, spreads
 
 
-def fusion_spreads(measurements: dict) -> dict:
-    """``{"network", "lines"}``: a model file's measured fusion spreads, or the defaults of
-    :mod:`jaxcal.calibration.fusion` where it carries none."""
-    from jaxcal.calibration.fusion import LINES_LOG_SPREAD, NETWORK_LOG_SPREAD
-
-    lines = measurements.get("lines_log_spread", LINES_LOG_SPREAD)
-    return {
-        "network": float(measurements.get("network_log_spread", NETWORK_LOG_SPREAD)),
-        "lines": tuple((float(n), float(spread)) for n, spread in lines),
-    }
-
-
 class Predictor:
     """A loaded network, jit-compiled once per input shape: ``predictor(images) -> Camera``.
 
@@ -216,7 +205,7 @@ class Predictor:
         self.spread_temperature = {n: float(stored.get(n, 1.0)) for n in PARAMETER_NAMES}
         shapes = self.measurements.get("spread_shape", {})
         self.spread_shape = {n: float(shapes.get(n, 1.0)) for n in PARAMETER_NAMES}
-        self.fusion_spreads = fusion_spreads(self.measurements)
+        self.fusion_spreads = measured_spreads(self.measurements)
         self._mirror = bool(mirror)
         self.checkpoint = checkpoint
         self.net_hw = tuple(int(v) for v in config["image_hw"])

@@ -46,18 +46,15 @@ def fused_record(
     (``Predictor.fusion_spreads``), the defaults of :mod:`jaxcal.calibration.fusion` without."""
     from jaxcal.calibration.export import calibration_record
     from jaxcal.calibration.fusion import (
-        LINES_LOG_SPREAD,
-        NETWORK_LOG_SPREAD,
         fuse_with_lines,
         fused_std,
+        measured_spreads,
         network_log_spread,
     )
 
-    spreads = spreads or {}
-    table = spreads.get("lines", LINES_LOG_SPREAD)
-    spread = network_log_spread(
-        record["lam"], lam_scale, default=spreads.get("network", NETWORK_LOG_SPREAD)
-    )
+    spreads = spreads or measured_spreads({})
+    table = spreads["lines"]
+    spread = network_log_spread(record["lam"], lam_scale, default=spreads["network"])
     fusion = fuse_with_lines(
         image,
         *(record[name] for name in ("f", "cx", "cy", "lam")),
