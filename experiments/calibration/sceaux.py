@@ -107,11 +107,15 @@ def write_folder(source: Path, out: Path) -> dict:
     from jaxcal.geometry.camera import Camera
 
     photos = read_photographs(source)
+    with tempfile.TemporaryDirectory() as work:  # the folder is written once the label exists
+        images = Path(work) / "images"
+        images.mkdir()
+        for name, data in photos.items():
+            (images / name).write_bytes(data)
+        reconstruction = self_calibrate(images, Path(work))
     out.mkdir(parents=True, exist_ok=True)
     for name, data in photos.items():
         (out / name).write_bytes(data)
-    with tempfile.TemporaryDirectory() as work:
-        reconstruction = self_calibrate(out, Path(work))
     camera = Camera.from_colmap(reconstruction["colmap_params"], HW)
     write_calibration(out, [calibration_entry(name, HW, camera) for name in photos])
     report = {
