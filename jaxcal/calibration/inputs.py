@@ -12,13 +12,8 @@ from pathlib import Path
 import numpy as np
 
 from jaxcal.calibration.pipeline import Frame, InputError
+from jaxcal.data.formats import IMAGE_SUFFIXES, is_image_file, is_video_file, known
 
-IMAGE_SUFFIXES = frozenset(
-    {".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm", ".pbm", ".jp2"}
-)
-VIDEO_SUFFIXES = frozenset(
-    {".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg", ".wmv", ".flv", ".ts"}
-)
 DEFAULT_FPS = 30.0
 
 
@@ -29,7 +24,7 @@ class Source:
 
 
 def _source(path: Path) -> Source:
-    return Source(path, "video" if path.suffix.lower() in VIDEO_SUFFIXES else "image")
+    return Source(path, "video" if is_video_file(path) else "image")
 
 
 def expand_inputs(arguments: list[str]) -> list[Source]:
@@ -41,12 +36,9 @@ def expand_inputs(arguments: list[str]) -> list[Source]:
     for argument in arguments:
         path = Path(argument)
         if path.is_dir():
-            files = sorted(
-                p for p in path.rglob("*") if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES
-            )
+            files = sorted(p for p in path.rglob("*") if is_image_file(p))
             if not files:
-                known = " ".join(sorted(IMAGE_SUFFIXES))
-                raise ValueError(f"{argument}: folder holds no images ({known})")
+                raise ValueError(f"{argument}: folder holds no images ({known(IMAGE_SUFFIXES)})")
             sources += [Source(p, "image") for p in files]
         elif path.exists():
             sources.append(_source(path))

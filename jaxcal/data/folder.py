@@ -37,6 +37,7 @@ from pathlib import Path
 
 import numpy as np
 
+from jaxcal.data.formats import IMAGE_SUFFIXES, is_image_file, known
 from jaxcal.data.images import (
     FileRecords,
     check_on_error,
@@ -49,7 +50,6 @@ from jaxcal.data.images import (
 )
 from jaxcal.validation import check_size
 
-IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp")
 CALIBRATION_NAMES = (
     "calibration.json",
     "calibration.yaml",
@@ -240,9 +240,7 @@ def find_calibration(*folders: Path) -> Path:
 
 def list_images(folder: Path, recursive: bool) -> list[Path]:
     pattern = "**/*" if recursive else "*"
-    return sorted(
-        p for p in folder.glob(pattern) if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES
-    )
+    return sorted(p for p in folder.glob(pattern) if is_image_file(p))
 
 
 def _stable_fraction(name: str) -> float:
@@ -291,9 +289,7 @@ class FolderSource(FileRecords):
         if folder == self.root:
             images = select_split(images, self.root, split, val_fraction)
         if not images:
-            raise ValueError(
-                f"{folder}: no images ({', '.join(IMAGE_SUFFIXES)}) for split {split!r}"
-            )
+            raise ValueError(f"{folder}: no images ({known(IMAGE_SUFFIXES)}) for split {split!r}")
         if calibration is not None:
             calibration_path = Path(calibration)
         else:

@@ -33,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 from jaxcal.calibration.video import colmap, motion
+from jaxcal.data.formats import IMAGE_SUFFIXES, VIDEO_SUFFIXES, is_image_file, is_video_file, known
 from jaxcal.geometry.camera import Camera
 
 PARAMETERS = ("f", "cx", "cy", "lam")
@@ -52,8 +53,6 @@ MAX_FOCAL_REL_STD = 0.05
 # within about 20 % on the drives, and a real correction stays inside this bound.
 MAX_FOCAL_CHANGE = 1.5
 LAM_RANGE = (-2.0, 1.0)  # beyond, the division model's refinement ran away
-VIDEO_SUFFIXES = frozenset({".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v", ".mpg", ".mpeg"})
-IMAGE_SUFFIXES = frozenset({".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm"})
 
 
 @dataclasses.dataclass(frozen=True)
@@ -160,9 +159,9 @@ def read_folder(path: Path) -> tuple[list[np.ndarray], list[str]]:
     """The images of a folder (recursive, sorted), RGB uint8, and their paths."""
     from jaxcal.data.images import read_image
 
-    files = sorted(p for p in path.rglob("*") if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES)
+    files = sorted(p for p in path.rglob("*") if is_image_file(p))
     if not files:
-        raise ValueError(f"{path}: folder holds no images")
+        raise ValueError(f"{path}: folder holds no images ({known(IMAGE_SUFFIXES)})")
     check_one_camera(files)
     frames = []
     for file in files:
@@ -180,9 +179,9 @@ def read_frames(source) -> tuple[list[np.ndarray], list[str]]:
         return read_folder(path)
     if not path.is_file():
         raise ValueError(f"{path}: no such file or folder")
-    if path.suffix.lower() in VIDEO_SUFFIXES:
+    if is_video_file(path):
         return read_video(path)
-    raise ValueError(f"{path}: not a video ({' '.join(sorted(VIDEO_SUFFIXES))}) or a folder")
+    raise ValueError(f"{path}: not a video ({known(VIDEO_SUFFIXES)}) or a folder")
 
 
 def _exif_camera(path: Path) -> tuple | None:
