@@ -1,6 +1,7 @@
 """The jit-compiled predictor: the resize, crop/resize consistency, compilation count, the
 sequence aggregation."""
 
+import contextlib
 import json
 
 import cv2
@@ -167,17 +168,57 @@ def test_mirror_averaged_prediction_mirrors_with_the_image():
     np.testing.assert_allclose(on_image.f, 0.5 * (plain(image).f + plain(mirrored).f), rtol=1e-5)
 
 
+@contextlib.contextmanager
+def programs_kept_in(directory):
+    """The program cache (jaxcal.calibration.programs) in ``directory``; off for ``None``."""
+    before = jax.config.jax_compilation_cache_dir
+    jax.config.update("jax_compilation_cache_dir", None if directory is None else str(directory))
+    try:
+        yield
+    finally:
+        jax.config.update("jax_compilation_cache_dir", before)
+
+
+@programs_kept_in(None)
 def test_one_compilation_per_input_shape():
     model, config = tiny_model()
     predictor = inference.Predictor(model, config, "tiny")
     first = _image((80, 200), seed=1)
     predictor(first)
     predictor(_image((80, 200), seed=2))
-    assert predictor.traces == 1
+    assert predictor.traces == predictor.programs == 1
     predictor(_image((81, 200), seed=2))
-    assert predictor.traces == 2
+    assert predictor.traces == predictor.programs == 2
     predictor(first)
-    assert predictor.traces == 2
+    assert predictor.traces == predictor.programs == 2
+
+
+def test_a_program_traced_once_serves_a_later_predictor_and_new_weights(tmp_path):
+    # Kept by the program cache: a predictor of the same network and input shape, another
+    # process's in practice, reads the program instead of tracing it, and its own weights go in.
+    with programs_kept_in(tmp_path):
+        on_first, on_other = _predicted_through_the_cache(tmp_path)
+    # The cached program computes what tracing the other weights computes.
+    model, config = tiny_model(1)
+    with programs_kept_in(None):
+        traced = inference.Predictor(model, config, "traced", mirror=True)
+        np.testing.assert_allclose(
+            _fields(traced(_image((90, 240), seed=3))), on_other, rtol=1e-6, atol=1e-7
+        )
+    assert not np.allclose(on_other, on_first)
+
+
+def _predicted_through_the_cache(tmp_path):
+    image = _image((90, 240), seed=3)
+    first = inference.load_predictor(write_tiny_checkpoint(tmp_path / "a.safetensors", 0))
+    on_first = _fields(first(image))
+    assert first.traces == 1 and any((tmp_path / "jaxcal-programs").glob("*.program"))
+    again = inference.load_predictor(write_tiny_checkpoint(tmp_path / "b.safetensors", 0))
+    np.testing.assert_array_equal(_fields(again(image)), on_first)
+    other = inference.load_predictor(write_tiny_checkpoint(tmp_path / "c.safetensors", 1))
+    on_other = _fields(other(image))
+    assert again.traces == other.traces == 0 and again.programs == other.programs == 1
+    return on_first, on_other
 
 
 @pytest.mark.parametrize(
@@ -315,7 +356,7 @@ def test_ensemble_predicts_the_average_of_its_members(tmp_path):
     np.testing.assert_allclose(got[0], np.sqrt(each[0, 0] * each[1, 0]), rtol=1e-5)
     np.testing.assert_allclose(got[1:], each[:, 1:].mean(0), rtol=1e-5, atol=1e-7)
     assert ensemble.net_hw == ensemble.members[0].net_hw and ensemble.mirror is False
-    assert ensemble.traces == 2  # one compilation per member
+    assert ensemble.programs == 2  # one program per member
 
 
 def test_ensemble_members_must_share_an_aspect():

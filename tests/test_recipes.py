@@ -28,7 +28,7 @@ def test_every_recipe_parses(path):
 def test_the_shipped_chain_links_its_stages_and_ends_in_the_shipped_model():
     stages = chain.read_chain(SHIPPED_CHAIN)
     assert len(stages) == 9 and stages[0]["config"].init is None
-    metadata, _ = checkpoints._read_safetensors(DEFAULT_CHECKPOINT)
+    metadata, _ = checkpoints.read_model_file(DEFAULT_CHECKPOINT)
     shipped = config_from_dict(json.loads(metadata["config"]))
     last = stages[-1]["config"]
     assert dataclasses.replace(last, init=shipped.init) == shipped

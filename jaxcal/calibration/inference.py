@@ -22,11 +22,11 @@ import pathlib
 
 import jax.numpy as jnp
 import numpy as np
-from flax import nnx
 
+from jaxcal.calibration import programs as program_cache
 from jaxcal.calibration.fusion import measured_spreads
 from jaxcal.geometry.camera import PARAMETER_NAMES, Camera, aspect_crop_box, mirrored_cx
-from jaxcal.nn import compilation, models
+from jaxcal.nn import compilation
 from jaxcal.synthesis import resolution
 from jaxcal.validation import as_rgb_batch
 
@@ -153,6 +153,8 @@ def predict_cameras(
     ``mirror`` averages both with the mirrored images' (:func:`mirror_averaged`);
     ``input_blur`` is the network's training config's (:func:`network_input`). Pure; jit it
     with ``net_hw``, ``mirror``, ``input_blur`` static."""
+    from flax import nnx
+
     model = nnx.merge(graphdef, state)
     x = network_input(images, net_hw, input_blur=input_blur)
     outputs = mirror_averaged(model, x) if mirror else model(x, train=False)
@@ -168,7 +170,12 @@ def predict_cameras(
 
 
 class Predictor:
-    """A loaded network, jit-compiled once per input shape: ``predictor(images) -> Camera``.
+    """A loaded network, compiled once per input shape: ``predictor(images) -> Camera``.
+
+    ``network`` is the model (an ``nnx.Module`` with its final weights) or a model file's
+    tensors by name (:mod:`jaxcal.nn.model_file`), from which the network is built only if a
+    program must be traced. Each program is a function of the weights and the images, kept
+    between processes by :mod:`jaxcal.calibration.programs`.
 
     Attributes:
       config: the training config dict of the checkpoint.
@@ -186,12 +193,12 @@ class Predictor:
       fusion_spreads: ``{"network": spread, "lines": table}`` that weigh this network against
         the plumb lines (:mod:`jaxcal.calibration.fusion`), measured on this model file
         (``measurements["network_log_spread"]``, ``["lines_log_spread"]``) or the defaults.
-      traces: how many times the prediction has been traced (one per new input shape).
+      traces: how many programs were traced (those not read from the program cache).
     """
 
     def __init__(
         self,
-        model: nnx.Module,
+        network,
         config: dict,
         checkpoint: str,
         *,
@@ -212,21 +219,85 @@ class Predictor:
         # Checkpoints from before the option blurred nothing.
         self.input_blur = float(config.get("input_blur", 0.0))
         self.trained_focal_range = trained_focal_range(config)
-        # Kernels that Winograd's algorithm evaluates are transformed once here, not per call.
-        self._graphdef, self._state = nnx.split(models.prepare_for_inference(model))
-        self.traces = 0
-        self._predict = compilation.jit(self._traced_predict)
+        if isinstance(network, dict):
+            self._model, tensors = None, network
+        else:
+            from jaxcal.nn.checkpoints import split_model, state_arrays
 
-    def _traced_predict(self, state, images):
-        self.traces += 1  # runs only while tracing: counts compilations
-        return predict_cameras(
-            self._graphdef,
-            state,
-            images,
-            self.net_hw,
-            mirror=self._mirror,
-            input_blur=self.input_blur,
-        )
+            self._model, tensors = network, state_arrays(split_model(network)[1])
+        self._names = tuple(sorted(tensors))
+        # Cast on the host: on the device, each distinct shape would compile a conversion.
+        self._leaves = tuple(jnp.asarray(np.asarray(tensors[n], np.float32)) for n in self._names)
+        self._programs = {}
+        self.traces = 0
+
+    def _description(self, images) -> dict:
+        """What determines the program for ``images`` (its key in the program cache)."""
+        return {
+            "config": self.config,
+            "layout": [[n, list(x.shape)] for n, x in zip(self._names, self._leaves, strict=True)],
+            "images": [list(images.shape), str(images.dtype)],
+            "mirror": self._mirror,
+            "input_blur": self.input_blur,
+        }
+
+    def _program(self, images):
+        """The compiled program for ``images``' shape and dtype: made once per process, read
+        from the program cache where an earlier process kept it, else traced and kept."""
+        spec = (tuple(images.shape), str(images.dtype))
+        if spec not in self._programs:
+            key = program_cache.entry_key(self._description(images))
+            exported = program_cache.load_program(key)
+            if exported is None:
+                exported = self._export(images)
+                program_cache.store_program(key, exported)
+            self._programs[spec] = compilation.jit(exported.call)
+        return self._programs[spec]
+
+    def _export(self, images):
+        """The prediction for ``images``' shape as a ``jax.export.Exported`` of ``(weights,
+        images)``: the network built from its config (or the model given), the Winograd kernels
+        transformed from the weights inside the program."""
+        import jax
+        import jax.export
+        from flax import nnx
+
+        from jaxcal.nn import checkpoints, models
+
+        if self._model is not None:
+            graphdef, target = checkpoints.split_model(self._model)
+        else:
+            graphdef, target = checkpoints.abstract_model_state(self.config)
+        names = self._names
+
+        def predict(leaves, images):
+            self.traces += 1  # runs only while tracing: counts traces
+            state = checkpoints.state_from_arrays(target, dict(zip(names, leaves, strict=True)))
+            model = models.prepare_for_inference(checkpoints.merge_model(graphdef, state))
+            camera, spreads = predict_cameras(
+                *nnx.split(model),
+                images,
+                self.net_hw,
+                mirror=self._mirror,
+                input_blur=self.input_blur,
+            )
+            cameras = (camera,) if spreads is None else (camera, spreads)
+            return tuple(getattr(c, n) for c in cameras for n in PARAMETER_NAMES)
+
+        specs = jax.ShapeDtypeStruct(images.shape, images.dtype)
+        return jax.export.export(jax.jit(predict))(self._leaves, specs)
+
+    def _run(self, images) -> tuple[Camera, Camera | None]:
+        fields = self._program(images)(self._leaves, images)
+        n = len(PARAMETER_NAMES)
+        spreads = Camera(*fields[n:]) if len(fields) > n else None
+        return Camera(*fields[:n]), spreads
+
+    @property
+    def programs(self) -> int:
+        """How many programs this predictor holds: one per input shape and dtype it has seen
+        (:attr:`traces` counts those it had to trace rather than read from the cache)."""
+        return len(self._programs)
 
     @property
     def mirror(self) -> bool:
@@ -250,7 +321,7 @@ class Predictor:
 
     def predict_checked(self, images) -> Camera:
         """:meth:`__call__` for images :meth:`check_images` has already returned."""
-        return self._predict(self._state, images)[0]
+        return self._run(images)[0]
 
     def estimate(self, images) -> tuple[Camera, Camera | None]:
         """``(camera, spreads)``: :meth:`__call__`'s camera and, for a network with spread
@@ -258,7 +329,7 @@ class Predictor:
         intervals and standard deviation follow with :attr:`spread_shape`,
         :mod:`jaxcal.calibration.uncertainty`) as a :class:`Camera` of ``(B,)`` fields; ``None``
         without spread heads."""
-        camera, spreads = self._predict(self._state, self.check_images(images))
+        camera, spreads = self._run(self.check_images(images))
         if spreads is None:
             return camera, None
         t = self.spread_temperature
@@ -339,6 +410,10 @@ class EnsemblePredictor:
     def traces(self) -> int:
         return sum(member.traces for member in self.members)
 
+    @property
+    def programs(self) -> int:
+        return sum(member.programs for member in self.members)
+
     def check_images(self, images, name: str = "images"):
         return self.members[0].check_images(images, name)
 
@@ -366,6 +441,21 @@ def focal_edge(f: float, focal_range: tuple[float, float], margin: float = FOCAL
     return None
 
 
+def network_layout(config: dict) -> dict[str, tuple]:
+    """``{name: shape}`` of the arrays the network of a training ``config`` holds, as a model
+    file stores them: from the program cache, else from the network built without allocating
+    (:func:`jaxcal.nn.checkpoints.abstract_model_state`) and kept there."""
+    key = program_cache.entry_key({"layout_of": config})
+    cached = program_cache.load_json(key)
+    if isinstance(cached, dict):
+        return {name: tuple(shape) for name, shape in cached.items()}
+    from jaxcal.nn import checkpoints
+
+    layout = checkpoints.state_layout(checkpoints.abstract_model_state(config)[1])
+    program_cache.store_json(key, {name: list(shape) for name, shape in layout.items()})
+    return layout
+
+
 def load_predictor(checkpoint=None, *, mirror: bool = True) -> Predictor | EnsemblePredictor:
     """A :class:`Predictor` from a training workdir, an orbax checkpoint or an exported
     ``.safetensors`` model (an :class:`EnsemblePredictor` from an ensemble file,
@@ -377,7 +467,7 @@ def load_predictor(checkpoint=None, *, mirror: bool = True) -> Predictor | Ensem
 
     The predictor takes RGB images (``cv2.imread`` gives BGR: convert first), ``uint8`` or
     float in ``[0, 1]``; anything else is a ``ValueError`` before the network runs."""
-    from jaxcal.nn.checkpoints import load_models_for_inference
+    from jaxcal.nn import model_file
 
     if checkpoint is None:
         if not DEFAULT_CHECKPOINT.is_file():
@@ -387,13 +477,19 @@ def load_predictor(checkpoint=None, *, mirror: bool = True) -> Predictor | Ensem
                 "(--checkpoint DIR)"
             )
         checkpoint = DEFAULT_CHECKPOINT
-    from jaxcal.nn.checkpoints import read_measurements
+    if pathlib.Path(checkpoint).is_file():
+        loaded = []
+        for tensors, config, where in model_file.read_members(checkpoint):
+            model_file.check_layout(tensors, network_layout(config), where)
+            loaded.append((tensors, config))
+    else:
+        from jaxcal.nn.checkpoints import load_models_for_inference
 
-    loaded = load_models_for_inference(checkpoint)
-    measurements = read_measurements(checkpoint)
+        loaded = load_models_for_inference(checkpoint)
+    measurements = model_file.read_measurements(checkpoint)
     members = [
-        Predictor(model, config, str(checkpoint), mirror=mirror, measurements=measurements)
-        for model, config in loaded
+        Predictor(network, config, str(checkpoint), mirror=mirror, measurements=measurements)
+        for network, config in loaded
     ]
     return members[0] if len(members) == 1 else EnsemblePredictor(members, str(checkpoint))
 

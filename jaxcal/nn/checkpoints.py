@@ -39,17 +39,21 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from jaxcal.nn.model_file import (
+    EXPORT_FORMAT,
+    MEASUREMENTS_KEY,
+    CheckpointError,
+    check_layout,
+    read_measurements,
+    read_members,
+    read_model_file,
+)
+from jaxcal.nn.model_file import one_line as _one_line
+
 FORMAT = "jaxcal-train-checkpoint"
-EXPORT_FORMAT = "jaxcal-model"
 VERSION = 1
-# Metadata key of what was measured of a model file after training (read_measurements).
-MEASUREMENTS_KEY = "measurements"
 CHECKPOINT_SUBDIR = "checkpoints"
 _EXPORT_DTYPES = {"bfloat16": jnp.bfloat16, "float16": np.float16, "float32": np.float32}
-
-
-class CheckpointError(ValueError):
-    """A checkpoint that is missing, truncated, corrupt or not jaxcal's."""
 
 
 def _ocp():
@@ -57,11 +61,6 @@ def _ocp():
     import orbax.checkpoint as ocp
 
     return ocp
-
-
-def _one_line(error: BaseException) -> str:
-    text = str(error).strip().splitlines()
-    return f"{type(error).__name__}: {text[0] if text else ''}"[:300]
 
 
 # ---- the training checkpoint manager ---------------------------------------------------------
@@ -185,6 +184,25 @@ def abstract_model_state(config: dict):
     return split_model(abstract)
 
 
+def state_arrays(model_state) -> dict:
+    """Every array of a model state under its ``/``-joined name, as a model file stores it."""
+    return _flatten(model_state)
+
+
+def state_from_arrays(target, arrays: dict):
+    """``target`` (a model state, of arrays or shapes) with each leaf replaced by the array of
+    its name in ``arrays``."""
+    return jax.tree_util.tree_map_with_path(
+        lambda key_path, _: arrays[_path_name(key_path)], target
+    )
+
+
+def state_layout(model_state) -> dict[str, tuple]:
+    """``{name: shape}`` of a model state's arrays under their ``/``-joined names, as a model
+    file stores them."""
+    return {name: tuple(value.shape) for name, value in _flatten(model_state).items()}
+
+
 def merge_model(graphdef, model_state, *, train: bool = False):
     model = nnx.merge(graphdef, model_state["params"], model_state["batch_stats"])
     model.train() if train else model.eval()
@@ -285,25 +303,11 @@ def export_safetensors(src_path, out_path, *, dtype: str = "bfloat16") -> pathli
     return _write_model_file(_stored_tensors(model, dtype), out_path, **metadata)
 
 
-def read_measurements(path) -> dict:
-    """What was measured of the model file at ``path`` on validation sets and stored with it
-    (:func:`with_measurements`): JSON ``{"spread_temperature": {name: t}, ...}``; ``{}`` for
-    files without, ensembles, and checkpoints."""
-    path = pathlib.Path(path)
-    if not path.is_file():
-        return {}
-    from safetensors import safe_open
-
-    with safe_open(str(path), "np") as handle:
-        text = (handle.metadata() or {}).get(MEASUREMENTS_KEY)
-    return {} if text is None else json.loads(text)
-
-
 def with_measurements(src_path, out_path, measurements: dict) -> pathlib.Path:
     """A copy of the model file ``src_path`` at ``out_path`` (the same path is allowed) whose
     metadata also carries ``measurements`` (merged over what it held)."""
     src_path = pathlib.Path(src_path)
-    metadata, tensors = _read_safetensors(src_path)
+    metadata, tensors = read_model_file(src_path)
     merged = read_measurements(src_path) | dict(measurements)
     metadata = {k: v for k, v in metadata.items() if k not in ("format", "version")}
     metadata[MEASUREMENTS_KEY] = json.dumps(merged, sort_keys=True)
@@ -384,24 +388,7 @@ def load_models_for_inference(path) -> list[tuple[nnx.Module, dict]]:
     path = pathlib.Path(path)
     if not path.is_file():
         return [load_model_for_inference(path)]
-    metadata, tensors = _read_safetensors(path)
-    if "members" not in metadata:
-        return [_model_from_tensors(tensors, json.loads(metadata["config"]), path)]
-    try:
-        members = json.loads(metadata["members"])
-        configs = [member["config"] for member in members]
-    except (ValueError, TypeError, KeyError):
-        raise CheckpointError(f"{path}: its ensemble metadata is not a list of members") from None
-    models = []
-    for index in range(len(configs)):
-        prefix = f"member{index}/"
-        own = {k[len(prefix) :]: v for k, v in tensors.items() if k.startswith(prefix)}
-        models.append(_model_from_tensors(own, configs[index], f"{path} member {index}"))
-    prefixes = tuple(f"member{index}/" for index in range(len(configs)))
-    stray = [name for name in tensors if not name.startswith(prefixes)]
-    if stray:
-        raise CheckpointError(f"{path}: {stray[0]} belongs to no member of the ensemble")
-    return models
+    return [_model_from_tensors(*member) for member in read_members(path)]
 
 
 def training_step(path) -> int | None:
@@ -423,46 +410,15 @@ def training_step(path) -> int | None:
         manager.close()
 
 
-def _read_safetensors(path: pathlib.Path) -> tuple[dict, dict]:
-    """``(metadata, tensors)`` of a jaxcal model file; :class:`CheckpointError` otherwise."""
-    from safetensors import SafetensorError, safe_open
-
-    try:
-        with safe_open(str(path), "np") as handle:
-            metadata = handle.metadata() or {}
-            tensors = {name: handle.get_tensor(name) for name in handle.keys()}  # noqa: SIM118
-    except (SafetensorError, OSError) as error:
-        raise CheckpointError(
-            f"{path} is not a readable safetensors file: {_one_line(error)}"
-        ) from None
-    if metadata.get("format") != EXPORT_FORMAT or not {"config", "members"} & set(metadata):
-        raise CheckpointError(f"{path} is not a jaxcal model file (no jaxcal config metadata)")
-    return metadata, tensors
-
-
 def _model_from_tensors(tensors: dict, config: dict, where) -> tuple[nnx.Module, dict]:
     """The model ``config`` describes, its state from ``tensors`` (``/``-joined names)."""
     graphdef, target = abstract_model_state(config)
-    flat_target = _flatten(target)
-    missing = sorted(set(flat_target) - set(tensors))
-    unexpected = sorted(set(tensors) - set(flat_target))
-    if missing or unexpected:
-        raise CheckpointError(
-            f"{where} does not match its config: missing {missing[:3]}, unexpected {unexpected[:3]}"
-        )
-    for name, spec in flat_target.items():
-        if tuple(tensors[name].shape) != tuple(spec.shape):
-            raise CheckpointError(
-                f"{where}: {name} has shape {tensors[name].shape}, expected {spec.shape}"
-            )
-    state = jax.tree_util.tree_map_with_path(
-        lambda key_path, _: tensors[_path_name(key_path)], target
-    )
-    return merge_model(graphdef, _as_float32(state)), config
+    check_layout(tensors, state_layout(target), where)
+    return merge_model(graphdef, _as_float32(state_from_arrays(target, tensors))), config
 
 
 def _load_safetensors_model(path: pathlib.Path):
-    metadata, tensors = _read_safetensors(path)
+    metadata, tensors = read_model_file(path)
     if "config" not in metadata:
         raise CheckpointError(
             f"{path} is an ensemble of {len(json.loads(metadata['members']))} models, not one "
