@@ -184,13 +184,14 @@ def test_one_compilation_per_input_shape():
     model, config = tiny_model()
     predictor = inference.Predictor(model, config, "tiny")
     first = _image((80, 200), seed=1)
+    assert predictor.traces == predictor.programs == 1  # the kernels' preparation
     predictor(first)
     predictor(_image((80, 200), seed=2))
-    assert predictor.traces == predictor.programs == 1
+    assert predictor.traces == predictor.programs == 2
     predictor(_image((81, 200), seed=2))
-    assert predictor.traces == predictor.programs == 2
+    assert predictor.traces == predictor.programs == 3
     predictor(first)
-    assert predictor.traces == predictor.programs == 2
+    assert predictor.traces == predictor.programs == 3
 
 
 def test_a_program_traced_once_serves_a_later_predictor_and_new_weights(tmp_path):
@@ -212,12 +213,12 @@ def _predicted_through_the_cache(tmp_path):
     image = _image((90, 240), seed=3)
     first = inference.load_predictor(write_tiny_checkpoint(tmp_path / "a.safetensors", 0))
     on_first = _fields(first(image))
-    assert first.traces == 1 and any((tmp_path / "jaxcal-programs").glob("*.program"))
+    assert first.traces == 2 and any((tmp_path / "jaxcal-programs").glob("*.program"))
     again = inference.load_predictor(write_tiny_checkpoint(tmp_path / "b.safetensors", 0))
     np.testing.assert_array_equal(_fields(again(image)), on_first)
     other = inference.load_predictor(write_tiny_checkpoint(tmp_path / "c.safetensors", 1))
     on_other = _fields(other(image))
-    assert again.traces == other.traces == 0 and again.programs == other.programs == 1
+    assert again.traces == other.traces == 0 and again.programs == other.programs == 2
     return on_first, on_other
 
 
@@ -356,7 +357,7 @@ def test_ensemble_predicts_the_average_of_its_members(tmp_path):
     np.testing.assert_allclose(got[0], np.sqrt(each[0, 0] * each[1, 0]), rtol=1e-5)
     np.testing.assert_allclose(got[1:], each[:, 1:].mean(0), rtol=1e-5, atol=1e-7)
     assert ensemble.net_hw == ensemble.members[0].net_hw and ensemble.mirror is False
-    assert ensemble.programs == 2  # one program per member
+    assert ensemble.programs == 4  # a preparation and a prediction per member
 
 
 def test_ensemble_members_must_share_an_aspect():

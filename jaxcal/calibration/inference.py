@@ -226,56 +226,98 @@ class Predictor:
 
             self._model, tensors = network, state_arrays(split_model(network)[1])
         self._names = tuple(sorted(tensors))
-        # Cast on the host: on the device, each distinct shape would compile a conversion.
-        self._leaves = tuple(jnp.asarray(np.asarray(tensors[n], np.float32)) for n in self._names)
+        self._layout = [[n, list(np.shape(tensors[n]))] for n in self._names]
+        self._structure = None
         self._programs = {}
         self.traces = 0
+        # Cast on the host: on the device, each distinct shape would compile a conversion.
+        weights = tuple(jnp.asarray(np.asarray(tensors[n], np.float32)) for n in self._names)
+        # Kernels that Winograd's algorithm evaluates are transformed once here, not per call.
+        self._weights = self._cached_program("prepare", weights, self._export_prepare)(weights)
 
-    def _description(self, images) -> dict:
-        """What determines the program for ``images`` (its key in the program cache)."""
-        return {
+    def _cached_program(self, name: str, example, export):
+        """The compiled program ``name`` for arguments like ``example``: made once per process,
+        read from the program cache where an earlier process kept it, else ``export(example)``
+        (a ``jax.export.Exported``) traced and kept."""
+        import jax
+
+        shapes = [[list(np.shape(x)), str(x.dtype)] for x in jax.tree.leaves(example)]
+        description = {
+            "program": name,
             "config": self.config,
-            "layout": [[n, list(x.shape)] for n, x in zip(self._names, self._leaves, strict=True)],
-            "images": [list(images.shape), str(images.dtype)],
+            "layout": self._layout,
+            "arguments": shapes,
             "mirror": self._mirror,
             "input_blur": self.input_blur,
         }
-
-    def _program(self, images):
-        """The compiled program for ``images``' shape and dtype: made once per process, read
-        from the program cache where an earlier process kept it, else traced and kept."""
-        spec = (tuple(images.shape), str(images.dtype))
-        if spec not in self._programs:
-            key = program_cache.entry_key(self._description(images))
+        key = program_cache.entry_key(description)
+        if key not in self._programs:
             exported = program_cache.load_program(key)
             if exported is None:
-                exported = self._export(images)
+                self.traces += 1
+                exported = export(example)
                 program_cache.store_program(key, exported)
-            self._programs[spec] = compilation.jit(exported.call)
-        return self._programs[spec]
+            self._programs[key] = compilation.jit(exported.call)
+        return self._programs[key]
 
-    def _export(self, images):
-        """The prediction for ``images``' shape as a ``jax.export.Exported`` of ``(weights,
-        images)``: the network built from its config (or the model given), the Winograd kernels
-        transformed from the weights inside the program."""
+    def _network_structure(self):
+        """``(graphdef, state)`` of the network and ``(graphdef, treedef)`` of its inference
+        form (kernels transformed), built only when a program must be traced."""
+        if self._structure is None:
+            import jax
+            from flax import nnx
+
+            from jaxcal.nn import checkpoints
+
+            if self._model is not None:
+                graphdef, target = checkpoints.split_model(self._model)
+            else:
+                graphdef, target = checkpoints.abstract_model_state(self.config)
+            ready = nnx.eval_shape(
+                lambda state: self._inference_network(graphdef, state, None), target
+            )
+            ready_graphdef, ready_state = nnx.split(ready)
+            self._structure = (graphdef, target), (ready_graphdef, jax.tree.structure(ready_state))
+        return self._structure
+
+    def _inference_network(self, graphdef, target, weights):
+        """The network of ``graphdef`` with ``weights`` (in name order; ``target``'s own arrays
+        for ``None``), its Winograd kernels transformed."""
+        from jaxcal.nn import checkpoints, models
+
+        if weights is not None:
+            target = checkpoints.state_from_arrays(
+                target, dict(zip(self._names, weights, strict=True))
+            )
+        return models.prepare_for_inference(checkpoints.merge_model(graphdef, target))
+
+    def _export_prepare(self, weights):
+        """weights in name order -> the inference network's state leaves, exported."""
         import jax
         import jax.export
         from flax import nnx
 
-        from jaxcal.nn import checkpoints, models
+        (graphdef, target), _ = self._network_structure()
 
-        if self._model is not None:
-            graphdef, target = checkpoints.split_model(self._model)
-        else:
-            graphdef, target = checkpoints.abstract_model_state(self.config)
-        names = self._names
+        def prepare(weights):
+            network = self._inference_network(graphdef, target, weights)
+            return tuple(jax.tree.leaves(nnx.split(network)[1]))
+
+        return jax.export.export(jax.jit(prepare))(weights)
+
+    def _export_predict(self, arguments):
+        """``(inference state leaves, images)`` -> the fields of the camera (and of the spreads,
+        for a network with spread heads), exported."""
+        import jax
+        import jax.export
+
+        _, (ready_graphdef, treedef) = self._network_structure()
 
         def predict(leaves, images):
-            self.traces += 1  # runs only while tracing: counts traces
-            state = checkpoints.state_from_arrays(target, dict(zip(names, leaves, strict=True)))
-            model = models.prepare_for_inference(checkpoints.merge_model(graphdef, state))
+            state = jax.tree.unflatten(treedef, leaves)
             camera, spreads = predict_cameras(
-                *nnx.split(model),
+                ready_graphdef,
+                state,
                 images,
                 self.net_hw,
                 mirror=self._mirror,
@@ -284,19 +326,22 @@ class Predictor:
             cameras = (camera,) if spreads is None else (camera, spreads)
             return tuple(getattr(c, n) for c in cameras for n in PARAMETER_NAMES)
 
+        weights, images = arguments
         specs = jax.ShapeDtypeStruct(images.shape, images.dtype)
-        return jax.export.export(jax.jit(predict))(self._leaves, specs)
+        return jax.export.export(jax.jit(predict))(weights, specs)
 
     def _run(self, images) -> tuple[Camera, Camera | None]:
-        fields = self._program(images)(self._leaves, images)
+        arguments = (self._weights, images)
+        fields = self._cached_program("predict", arguments, self._export_predict)(*arguments)
         n = len(PARAMETER_NAMES)
         spreads = Camera(*fields[n:]) if len(fields) > n else None
         return Camera(*fields[:n]), spreads
 
     @property
     def programs(self) -> int:
-        """How many programs this predictor holds: one per input shape and dtype it has seen
-        (:attr:`traces` counts those it had to trace rather than read from the cache)."""
+        """How many programs this predictor holds: the kernels' preparation, and a prediction
+        per input shape and dtype it has seen (:attr:`traces` counts those it had to trace
+        rather than read from the program cache)."""
         return len(self._programs)
 
     @property
