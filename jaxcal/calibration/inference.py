@@ -20,6 +20,7 @@ from __future__ import annotations
 import math
 import pathlib
 
+import jax
 import jax.numpy as jnp
 import numpy as np
 
@@ -230,8 +231,9 @@ class Predictor:
         self._structure = None
         self._programs = {}
         self.traces = 0
-        # Cast on the host: on the device, each distinct shape would compile a conversion.
-        weights = tuple(jnp.asarray(np.asarray(tensors[n], np.float32)) for n in self._names)
+        # Cast on the host (on the device, each distinct shape would compile a conversion), and
+        # sent in one transfer.
+        weights = jax.device_put(tuple(np.asarray(tensors[n], np.float32) for n in self._names))
         # Kernels that Winograd's algorithm evaluates are transformed once here, not per call.
         self._weights = self._cached_program("prepare", weights, self._export_prepare)(weights)
 
@@ -239,8 +241,6 @@ class Predictor:
         """The compiled program ``name`` for arguments like ``example``: made once per process,
         read from the program cache where an earlier process kept it, else ``export(example)``
         (a ``jax.export.Exported``) traced and kept."""
-        import jax
-
         shapes = [[list(np.shape(x)), str(x.dtype)] for x in jax.tree.leaves(example)]
         description = {
             "program": name,
@@ -264,7 +264,6 @@ class Predictor:
         """``(graphdef, state)`` of the network and ``(graphdef, treedef)`` of its inference
         form (kernels transformed), built only when a program must be traced."""
         if self._structure is None:
-            import jax
             from flax import nnx
 
             from jaxcal.nn import checkpoints
@@ -293,7 +292,6 @@ class Predictor:
 
     def _export_prepare(self, weights):
         """weights in name order -> the inference network's state leaves, exported."""
-        import jax
         import jax.export
         from flax import nnx
 
@@ -308,7 +306,6 @@ class Predictor:
     def _export_predict(self, arguments):
         """``(inference state leaves, images)`` -> the fields of the camera (and of the spreads,
         for a network with spread heads), exported."""
-        import jax
         import jax.export
 
         _, (ready_graphdef, treedef) = self._network_structure()
