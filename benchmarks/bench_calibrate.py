@@ -18,8 +18,9 @@ Contenders measured side by side run in rounds whose orders follow a Williams de
    jaxcal.calibration.calibrate"`` as processes, and a child process (this script with ``--child``)
    that does what the command does and times each step with ``time.perf_counter``: importing
    ``jaxcal.calibration.calibrate``, enabling the cache (which imports jax), importing
-   ``jaxcal.calibration.inference`` (flax, the model), the first call of ``load_predictor()``,
-   reading the photo, the first
+   ``jaxcal.calibration.inference``, the first call of ``load_predictor()`` (the model file read,
+   its programs read from the cache: :mod:`jaxcal.calibration.programs`), reading the photo, the
+   first
    and the second prediction (``estimate_batch``, as the command calls it), and the plumb-line
    fusion (``fuse_with_lines``). The process's wall time beyond their sum is interpreter start,
    the child's own imports and exit.
@@ -64,7 +65,7 @@ WARMUP_PHOTOS = 9
 CHILD_STEPS = (
     ("import_calibrate_s", "import jaxcal.calibration.calibrate"),
     ("enable_cache_s", "enable_compilation_cache() (imports jax)"),
-    ("import_inference_s", "import jaxcal.calibration.inference (flax, model)"),
+    ("import_inference_s", "import jaxcal.calibration.inference"),
     ("load_predictor_s", "load_predictor() first call"),
     ("read_image_s", "read_image(photo)"),
     ("first_prediction_s", "first prediction"),
