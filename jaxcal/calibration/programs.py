@@ -9,9 +9,9 @@ model file, deserializing and XLA's cached compilation remain.
 
 An entry is keyed by everything that determines it: what the caller describes (the network's
 config and array layout, the input's shape and dtype, the predictor's options), the source of
-the ``jaxcal`` package, jax's and jaxlib's versions and the backend. The weights are arguments of
-a program, not part of it. An entry that cannot be read is ignored and written again. With the
-compilation cache off (no ``jax_compilation_cache_dir``) nothing is kept.
+the ``jaxcal`` package, the versions of jax, jaxlib, flax and numpy, and the backend. The weights
+are arguments of a program, not part of it. An entry that cannot be read is ignored and written
+again. With the compilation cache off (no ``jax_compilation_cache_dir``) nothing is kept.
 """
 
 from __future__ import annotations
@@ -20,6 +20,7 @@ import functools
 import hashlib
 import json
 import pathlib
+from importlib import metadata
 
 SUBDIR = "jaxcal-programs"
 _PACKAGE = pathlib.Path(__file__).resolve().parents[1]
@@ -54,6 +55,9 @@ def entry_key(description: dict) -> str:
         "jaxcal": source_fingerprint(),
         "jax": jax.__version__,
         "jaxlib": jaxlib.__version__,
+        # What the programs are traced with; read from the installed metadata, not imported.
+        "flax": metadata.version("flax"),
+        "numpy": metadata.version("numpy"),
         "backend": jax.default_backend(),
         "device": jax.devices()[0].device_kind,
     }
