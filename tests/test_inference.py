@@ -399,3 +399,15 @@ def test_sequence_aggregate_weighs_frames_by_their_spreads():
     assert aggregate["std"]["f"] == pytest.approx(0.5) and "weighted_by" in aggregate
     plain = aggregate_records([{k: v for k, v in r.items() if k != "std"} for r in records])
     assert plain["f"] == pytest.approx(1.4) and "std" not in plain
+
+
+def test_a_corrupt_program_entry_is_traced_again(tmp_path):
+    image = _image((90, 240), seed=4)
+    path = write_tiny_checkpoint(tmp_path / "a.safetensors", 0)
+    with programs_kept_in(tmp_path):
+        expected = _fields(inference.load_predictor(path)(image))
+        for entry in (tmp_path / "jaxcal-programs").glob("*.program"):
+            entry.write_bytes(entry.read_bytes()[:100])  # cut short, as by a full disk
+        again = inference.load_predictor(path)
+        np.testing.assert_array_equal(_fields(again(image)), expected)
+    assert again.traces == 2  # both programs traced anew, and kept again
