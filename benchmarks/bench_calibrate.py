@@ -385,7 +385,13 @@ def run(args) -> dict:
             "folder_repeats": args.folder_repeats,
             "quick": args.quick,
         },
-        "photo": {"name": path.name, "path": str(path), "source": source, "hw": image.shape[:2]},
+        # The home folder as ~: a record names no machine's paths.
+        "photo": {
+            "name": path.name,
+            "path": str(path).replace(str(Path.home()), "~", 1),
+            "source": source,
+            "hw": image.shape[:2],
+        },
         "one_photo": one,
         "split": parts,
         "folder": many,
