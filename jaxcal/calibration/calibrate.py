@@ -85,7 +85,9 @@ def enable_compilation_cache() -> str | None:
     if not directory:
         return None
     jax.config.update("jax_compilation_cache_dir", directory)
-    jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
+    # Every program kept, however quick to compile: the kernels' preparation compiles in under a
+    # second, and compiling it again was a second of every cold process.
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
     return directory
 
 
