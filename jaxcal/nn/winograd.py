@@ -91,8 +91,13 @@ def _combine(matrix: np.ndarray, parts: list) -> list:
 def transformed_kernel(kernel: jax.Array) -> jax.Array:
     """``G g G^T`` of an HWIO kernel ``(3, 3, C, K)``: ``(POINTS, C, K)``, row-major over
     ``(a, b)``."""
-    u = jnp.einsum("ai,ijck,bj->abck", _G, kernel, _G, precision=lax.Precision.HIGHEST)
-    return u.reshape(POINTS, *kernel.shape[2:])
+    channels = kernel.shape[2:]
+    g = kernel.reshape(3, 3, -1)
+    # Two matrix products over the flattened channels: XLA's CPU einsum of the three operands
+    # is several times slower.
+    rows = jnp.tensordot(_G, g, axes=(1, 0), precision=lax.Precision.HIGHEST)  # (a, j, ck)
+    u = jnp.tensordot(_G, rows, axes=(1, 1), precision=lax.Precision.HIGHEST)  # (b, a, ck)
+    return jnp.swapaxes(u, 0, 1).reshape(POINTS, *channels)
 
 
 def _tile_grid(h: int, w: int) -> tuple[int, int]:
