@@ -241,24 +241,26 @@ class Predictor:
         """The compiled program ``name`` for arguments like ``example``: made once per process,
         read from the program cache where an earlier process kept it, else ``export(example)``
         (a ``jax.export.Exported``) traced and kept."""
-        shapes = [[list(np.shape(x)), str(x.dtype)] for x in jax.tree.leaves(example)]
-        description = {
-            "program": name,
-            "config": self.config,
-            "layout": self._layout,
-            "arguments": shapes,
-            "mirror": self._mirror,
-            "input_blur": self.input_blur,
-        }
-        key = program_cache.entry_key(description)
-        if key not in self._programs:
+        signature = (name, tuple((np.shape(x), str(x.dtype)) for x in jax.tree.leaves(example)))
+        if signature not in self._programs:
+            # The cache key (a hash of all that determines the program) only on a miss: every
+            # prediction passes here.
+            description = {
+                "program": name,
+                "config": self.config,
+                "layout": self._layout,
+                "arguments": [[list(shape), dtype] for shape, dtype in signature[1]],
+                "mirror": self._mirror,
+                "input_blur": self.input_blur,
+            }
+            key = program_cache.entry_key(description)
             exported = program_cache.load_program(key)
             if exported is None:
                 self.traces += 1
                 exported = export(example)
                 program_cache.store_program(key, exported)
-            self._programs[key] = compilation.jit(exported.call)
-        return self._programs[key]
+            self._programs[signature] = compilation.jit(exported.call)
+        return self._programs[signature]
 
     def _network_structure(self):
         """``(graphdef, state)`` of the network and ``(graphdef, treedef)`` of its inference

@@ -45,13 +45,14 @@ def source_fingerprint() -> str:
     return digest.hexdigest()
 
 
-def entry_key(description: dict) -> str:
-    """The cache key of ``description`` (JSON-able) with the source, versions and backend."""
+@functools.cache
+def environment() -> dict:
+    """What besides a program's description determines it: jaxcal's source, the versions of
+    what traces it, the backend and device."""
     import jax
     import jaxlib
 
-    full = {
-        "description": description,
+    return {
         "jaxcal": source_fingerprint(),
         "jax": jax.__version__,
         "jaxlib": jaxlib.__version__,
@@ -61,6 +62,11 @@ def entry_key(description: dict) -> str:
         "backend": jax.default_backend(),
         "device": jax.devices()[0].device_kind,
     }
+
+
+def entry_key(description: dict) -> str:
+    """The cache key of ``description`` (JSON-able) with the :func:`environment`."""
+    full = {"description": description, **environment()}
     text = json.dumps(full, sort_keys=True, separators=(",", ":"))
     return hashlib.sha256(text.encode()).hexdigest()[:40]
 
